@@ -25,7 +25,7 @@ typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
 peers:
-	bash tools/build-igtl-peers.sh .peers
+	bash tools/build-igtl-peers.sh $(CURDIR)/.peers
 
 test: $(STAMP) peers lint typecheck
 	IGTL_PEERS=$(CURDIR)/.peers $(PY) -m pytest

@@ -1,0 +1,308 @@
+"""Registration-service configuration: YAML validated into typed, frozen values.
+
+Every error names the offending key. Relative file paths are resolved against the folder of the
+config file; a missing ``session_dir`` falls back to ``./sessions`` in the working directory.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+BUNDLED_FEMUR = Path(__file__).resolve().parent / "data" / "ProximalFemur.ply"
+
+
+class ConfigError(ValueError):
+    """The configuration is invalid; ``key`` names the offending entry."""
+
+    def __init__(self, key: str, problem: str) -> None:
+        super().__init__(f"config key '{key}': {problem}")
+        self.key = key
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    host: str
+    port: int
+
+
+@dataclass(frozen=True)
+class ToolNames:
+    """Transform names read from the tracker stream."""
+
+    pointer: str = "StylusToReference"
+    reference: str = "ReferenceToTracker"
+    pointer_to_tracker: str = "StylusToTracker"
+
+
+@dataclass(frozen=True)
+class CollectionSettings:
+    """Still-window and sampling parameters (see docs/registration-service.md)."""
+
+    min_frames: int = 10
+    window_s: float = 1.0
+    max_spread_mm: float = 0.5
+    timeout_s: float = 3.0
+    pose_max_age_s: float = 0.5
+    surface_min_distance_mm: float = 10.0
+
+
+@dataclass(frozen=True)
+class RegistrationSettings:
+    fle_mm: float = 0.35
+    tracker_noise_mm: float = 0.25
+    max_iterations: int = 100
+    max_fre_mm: float = 2.0
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    tracker: Endpoint = field(default_factory=lambda: Endpoint("127.0.0.1", 18944))
+    server: Endpoint = field(default_factory=lambda: Endpoint("127.0.0.1", 18945))
+    tools: ToolNames = field(default_factory=ToolNames)
+    tip_calibration: np.ndarray | None = None
+    model_file: Path | None = BUNDLED_FEMUR
+    planned_landmarks_file: Path | None = None
+    collection: CollectionSettings = field(default_factory=CollectionSettings)
+    registration: RegistrationSettings = field(default_factory=RegistrationSettings)
+    session_dir: Path = field(default_factory=lambda: Path("sessions"))
+
+    def with_overrides(
+        self,
+        tracker: Endpoint | None = None,
+        server_host: str | None = None,
+        server_port: int | None = None,
+        session_dir: Path | None = None,
+    ) -> ServiceConfig:
+        server = Endpoint(
+            server_host if server_host is not None else self.server.host,
+            server_port if server_port is not None else self.server.port,
+        )
+        return replace(
+            self,
+            tracker=tracker or self.tracker,
+            server=server,
+            session_dir=session_dir if session_dir is not None else self.session_dir,
+        )
+
+
+def parse_endpoint(text: str, key: str, default_port: int) -> Endpoint:
+    """``HOST:PORT`` (or ``HOST``) → Endpoint; ``igtl://`` prefix tolerated."""
+    value = text.strip()
+    if value.startswith("igtl://"):
+        value = value[len("igtl://") :]
+    host, sep, port_text = value.rpartition(":")
+    if not sep:
+        host, port_text = value, str(default_port)
+    if not host:
+        raise ConfigError(key, f"'{text}' has no host (expected HOST:PORT)")
+    return Endpoint(host, _port(port_text, key))
+
+
+def _port(value: Any, key: str) -> int:
+    try:
+        port = int(value)
+    except (TypeError, ValueError):
+        raise ConfigError(key, f"port must be an integer, got {value!r}") from None
+    if not 0 <= port <= 65535:
+        raise ConfigError(key, f"port {port} outside 0..65535")
+    return port
+
+
+def _mapping(data: Any, key: str) -> Mapping[str, Any]:
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(key, f"must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def _check_keys(data: Mapping[str, Any], allowed: set[str], prefix: str) -> None:
+    for name in data:
+        if name not in allowed:
+            full = f"{prefix}.{name}" if prefix else str(name)
+            raise ConfigError(full, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _number(
+    data: Mapping[str, Any], name: str, default: float, prefix: str, *, positive: bool = True
+) -> float:
+    key = f"{prefix}.{name}"
+    value = data.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(key, f"must be a number, got {value!r}")
+    if not math.isfinite(value) or (positive and value <= 0):
+        raise ConfigError(key, f"must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def _integer(data: Mapping[str, Any], name: str, default: int, prefix: str, minimum: int) -> int:
+    key = f"{prefix}.{name}"
+    value = data.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(key, f"must be an integer, got {value!r}")
+    if value < minimum:
+        raise ConfigError(key, f"must be >= {minimum}, got {value}")
+    return value
+
+
+def _string(data: Mapping[str, Any], name: str, default: str, prefix: str) -> str:
+    key = f"{prefix}.{name}"
+    value = data.get(name, default)
+    if not isinstance(value, str) or not value:
+        raise ConfigError(key, f"must be a non-empty string, got {value!r}")
+    if len(value.encode()) > 20:
+        raise ConfigError(key, f"'{value}' is longer than the 20-byte OpenIGTLink device name")
+    return value
+
+
+def parse_tip_calibration(value: Any, key: str = "tip_calibration") -> np.ndarray | None:
+    """``null``, ``{translation_mm: [x,y,z]}`` or ``{matrix: 4x4}`` → StylusTipToStylus."""
+    if value is None:
+        return None
+    data = _mapping(value, key)
+    _check_keys(data, {"translation_mm", "matrix"}, key)
+    if ("translation_mm" in data) == ("matrix" in data):
+        raise ConfigError(key, "give exactly one of 'translation_mm' or 'matrix'")
+    if "translation_mm" in data:
+        try:
+            t = np.asarray(data["translation_mm"], dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}.translation_mm", "must be three numbers") from None
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise ConfigError(f"{key}.translation_mm", "must be three finite numbers")
+        matrix = np.eye(4)
+        matrix[:3, 3] = t
+        return matrix
+    try:
+        matrix = np.asarray(data["matrix"], dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}.matrix", "must be a 4x4 list of numbers") from None
+    validate_rigid(matrix, f"{key}.matrix")
+    return matrix
+
+
+def validate_rigid(matrix: np.ndarray, key: str) -> None:
+    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        raise ConfigError(key, "must be a finite 4x4 matrix")
+    rotation = matrix[:3, :3]
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4) or np.linalg.det(rotation) < 0:
+        raise ConfigError(key, "upper 3x3 is not a rotation")
+    if not np.allclose(matrix[3], [0, 0, 0, 1]):
+        raise ConfigError(key, "last row must be 0 0 0 1")
+
+
+def _path(data: Mapping[str, Any], name: str, base: Path, default: Path | None) -> Path | None:
+    if name not in data:
+        return default
+    value = data[name]
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise ConfigError(name, f"must be a file path or null, got {value!r}")
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else (base / path).resolve()
+
+
+def config_from_mapping(raw: Any, base: Path) -> ServiceConfig:
+    """Validate an already-parsed YAML document."""
+    data = _mapping(raw, "<root>")
+    _check_keys(
+        data,
+        {
+            "tracker",
+            "server",
+            "tools",
+            "tip_calibration",
+            "model",
+            "planned_landmarks",
+            "collection",
+            "registration",
+            "session_dir",
+        },
+        "",
+    )
+    tracker = _mapping(data.get("tracker"), "tracker")
+    _check_keys(tracker, {"host", "port"}, "tracker")
+    server = _mapping(data.get("server"), "server")
+    _check_keys(server, {"host", "port"}, "server")
+    tools = _mapping(data.get("tools"), "tools")
+    _check_keys(tools, {"pointer", "reference", "pointer_to_tracker"}, "tools")
+    collection = _mapping(data.get("collection"), "collection")
+    defaults_c = CollectionSettings()
+    _check_keys(collection, set(defaults_c.__dataclass_fields__), "collection")
+    registration = _mapping(data.get("registration"), "registration")
+    defaults_r = RegistrationSettings()
+    _check_keys(registration, set(defaults_r.__dataclass_fields__), "registration")
+
+    for name in ("model", "planned_landmarks"):
+        path = _path(data, name, base, None)
+        if path is not None and not path.is_file():
+            raise ConfigError(name, f"file not found: {path}")
+
+    session_value = data.get("session_dir")
+    if session_value is not None and (not isinstance(session_value, str) or not session_value):
+        raise ConfigError("session_dir", f"must be a folder path, got {session_value!r}")
+    session_dir = Path("sessions")
+    if isinstance(session_value, str):
+        session_dir = Path(session_value).expanduser()
+        if not session_dir.is_absolute():
+            session_dir = (base / session_dir).resolve()
+
+    return ServiceConfig(
+        tracker=Endpoint(
+            str(tracker.get("host", "127.0.0.1")), _port(tracker.get("port", 18944), "tracker.port")
+        ),
+        server=Endpoint(
+            str(server.get("host", "127.0.0.1")), _port(server.get("port", 18945), "server.port")
+        ),
+        tools=ToolNames(
+            pointer=_string(tools, "pointer", ToolNames.pointer, "tools"),
+            reference=_string(tools, "reference", ToolNames.reference, "tools"),
+            pointer_to_tracker=_string(tools, "pointer_to_tracker", ToolNames.pointer_to_tracker, "tools"),
+        ),
+        tip_calibration=parse_tip_calibration(data.get("tip_calibration")),
+        model_file=_path(data, "model", base, BUNDLED_FEMUR),
+        planned_landmarks_file=_path(data, "planned_landmarks", base, None),
+        collection=CollectionSettings(
+            min_frames=_integer(collection, "min_frames", defaults_c.min_frames, "collection", 2),
+            window_s=_number(collection, "window_s", defaults_c.window_s, "collection"),
+            max_spread_mm=_number(collection, "max_spread_mm", defaults_c.max_spread_mm, "collection"),
+            timeout_s=_number(collection, "timeout_s", defaults_c.timeout_s, "collection"),
+            pose_max_age_s=_number(collection, "pose_max_age_s", defaults_c.pose_max_age_s, "collection"),
+            surface_min_distance_mm=_number(
+                collection, "surface_min_distance_mm", defaults_c.surface_min_distance_mm, "collection"
+            ),
+        ),
+        registration=RegistrationSettings(
+            fle_mm=_number(registration, "fle_mm", defaults_r.fle_mm, "registration"),
+            tracker_noise_mm=_number(
+                registration, "tracker_noise_mm", defaults_r.tracker_noise_mm, "registration"
+            ),
+            max_iterations=_integer(
+                registration, "max_iterations", defaults_r.max_iterations, "registration", 1
+            ),
+            max_fre_mm=_number(registration, "max_fre_mm", defaults_r.max_fre_mm, "registration"),
+        ),
+        session_dir=session_dir,
+    )
+
+
+def load_config(path: Path) -> ServiceConfig:
+    """Read and validate a YAML config file; raises ConfigError naming the key."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("--config", f"cannot read {path}: {exc.strerror}") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError("--config", f"{path} is not valid YAML: {exc}") from None
+    return config_from_mapping(raw, path.resolve().parent)

@@ -1,0 +1,213 @@
+"""navdemo: the whole registration workflow on the simulated Vicra, end to end.
+
+Starts vicra-sim, tracker-server and registration-service as separate processes with the commands
+docker-compose.yml declares (rewritten for one host: free ports, 127.0.0.1), drives the workflow through
+regctl, prints the error table next to the true target error, writes the session directory under --out,
+stops every process and exits 0 only when the registration succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import time
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from types import FrameType
+
+from navdemo.compose import COMPOSE_FILE, ComposeError, load_compose
+from navdemo.processes import ServiceStartError
+from navdemo.regctl import RegctlError
+from navdemo.simcontrol import SimControlError
+from navdemo.workflow import SERVICE_ORDER, Demo, DemoFailure, DemoOptions, format_table
+
+logger = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_SERVICE = 0, 1, 2, 3
+
+
+def _version() -> str:
+    try:
+        return version("navreg")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="navdemo",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Exit codes: 0 registration succeeded (status ok and true TRE under --max-tre-mm), "
+        "1 registration failed or a workflow step failed, 2 bad usage, 3 a service did not start.",
+    )
+    parser.add_argument(
+        "--model", type=Path, help="bone model (STL, PLY, OBJ, VTK, VTP); default the bundled femur"
+    )
+    parser.add_argument(
+        "--landmarks",
+        type=Path,
+        help="planned landmarks (.mrk.json, .fcsv, .csv); default: a farthest-point set on the exposed bone",
+    )
+    parser.add_argument(
+        "--surface-points", type=int, default=10, metavar="N", help="surface points (default 10)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=1, help="seed for the simulator and the touched points (default 1)"
+    )
+    parser.add_argument("--out", type=Path, help="output folder (default ./demo-output/<UTC timestamp>)")
+    parser.add_argument(
+        "--landmark-count", type=int, default=4, metavar="N", help="landmarks to plan (default 4)"
+    )
+    parser.add_argument(
+        "--landmark-error-mm",
+        type=float,
+        default=1.5,
+        help="RMS distance between a planned landmark and where it is touched (default 1.5)",
+    )
+    parser.add_argument(
+        "--max-tre-mm",
+        type=float,
+        default=1.0,
+        help="success needs the true TRE RMS below this (default 1.0)",
+    )
+    parser.add_argument(
+        "--standard-ports",
+        action="store_true",
+        help="use the cart's ports (18944, 18945, 8765, 8766) instead of free ephemeral ones",
+    )
+    parser.add_argument(
+        "--keep-running",
+        action="store_true",
+        help="after the run keep the services up (e.g. for 3D Slicer) until Ctrl-C",
+    )
+    parser.add_argument(
+        "--compose-file", type=Path, default=COMPOSE_FILE, help="default: the project's docker-compose.yml"
+    )
+    parser.add_argument(
+        "--print-commands", action="store_true", help="print the service commands as JSON and exit"
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    return parser
+
+
+def _validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    for name in ("model", "landmarks"):
+        path = getattr(args, name)
+        if path is not None:
+            if not path.is_file():
+                parser.error(f"--{name}: {path} is not a file")
+            setattr(args, name, path.resolve())
+    if args.surface_points < 3:
+        parser.error("--surface-points must be at least 3")
+    if args.landmark_count < 3:
+        parser.error("--landmark-count must be at least 3")
+    if not 0 <= args.landmark_error_mm <= 20:
+        parser.error("--landmark-error-mm must be between 0 and 20")
+    if not args.max_tre_mm > 0:
+        parser.error("--max-tre-mm must be positive")
+
+
+class _Terminated(Exception):
+    pass
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise _Terminated()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _validate(parser, args)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    try:
+        project = load_compose(args.compose_file)
+        missing = [s for s in SERVICE_ORDER if s not in project.services]
+        if missing:
+            raise ComposeError(f"{args.compose_file}: missing services {missing}")
+    except ComposeError as exc:
+        print(f"navdemo: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    out = args.out or Path("demo-output") / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    options = DemoOptions(
+        model=args.model,
+        landmarks=args.landmarks,
+        surface_points=args.surface_points,
+        seed=args.seed,
+        out=out.resolve(),
+        landmark_count=args.landmark_count,
+        landmark_error_mm=args.landmark_error_mm,
+        max_tre_mm=args.max_tre_mm,
+        standard_ports=args.standard_ports,
+        keep_running=args.keep_running,
+    )
+    bin_dir = Path(sys.executable).parent
+    demo = Demo(project, options, bin_dir=bin_dir, say=lambda text: print(text, flush=True))
+    if args.print_commands:
+        print(json.dumps(demo.commands, indent=2))
+        return EXIT_OK
+
+    options.out.mkdir(parents=True, exist_ok=True)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        demo.say(f"navdemo {_version()}: output in {options.out}")
+        demo.start_services()
+        result = demo.run_workflow()
+        print(format_table(result))
+        if result.session_dir is not None:
+            print(f"Session directory: {result.session_dir}")
+        (options.out / "navdemo.json").write_text(
+            json.dumps(
+                {
+                    "succeeded": result.succeeded,
+                    "problems": result.problems,
+                    "true_tre_mm": result.true_tre_mm,
+                    "targets": result.targets,
+                    "status": result.report.get("status"),
+                    "session_dir": str(result.session_dir) if result.session_dir else None,
+                    "elapsed_s": result.elapsed_s,
+                    "commands": demo.commands,
+                },
+                indent=2,
+            )
+            + "\n",
+            encoding="utf-8",
+        )
+        if options.keep_running:
+            ports = {f"{s}:{p}": local for (s, p), local in demo.network.ports.items()}
+            print(f"Services keep running ({ports}); Ctrl-C to stop.", flush=True)
+            while True:
+                demo.check_alive()
+                time.sleep(0.5)
+        if result.succeeded:
+            print(f"navdemo: registration succeeded in {result.elapsed_s:.1f} s")
+            return EXIT_OK
+        print("navdemo: registration FAILED: " + "; ".join(result.problems))
+        return EXIT_FAILED
+    except ServiceStartError as exc:
+        print(f"navdemo: {exc}", file=sys.stderr)
+        return EXIT_SERVICE
+    except (DemoFailure, RegctlError, SimControlError, OSError, ValueError) as exc:
+        print(f"navdemo: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except (KeyboardInterrupt, _Terminated):
+        print("navdemo: interrupted; stopping the services", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        demo.stop_services()
+        print(
+            f"navdemo: logs in {options.out / 'logs'}", file=sys.stderr
+        ) if not args.print_commands else None
+
+
+if __name__ == "__main__":
+    sys.exit(main())

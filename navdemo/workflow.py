@@ -1,0 +1,336 @@
+"""The navdemo run: start the three services as compose declares them, drive the workflow through regctl,
+compare the result with the simulator's ground truth, and leave the session directory behind."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navdemo import planning
+from navdemo.compose import ComposeProject, LocalNetwork, option_value, with_option
+from navdemo.processes import ManagedProcess
+from navdemo.regctl import Regctl, RegctlError
+from navdemo.simcontrol import SimControl
+
+logger = logging.getLogger(__name__)
+
+SIM, TRACKER, REGISTRATION = "vicra-sim", "tracker-server", "registration-service"
+SERVICE_ORDER = (SIM, TRACKER, REGISTRATION)
+SIM_CONTROL_PORT = 8766
+REGISTRATION_PORT = 18945
+SESSIONS_VOLUME = "sessions"
+
+
+class DemoFailure(RuntimeError):
+    """A step of the workflow failed; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    model: Path | None
+    landmarks: Path | None
+    surface_points: int
+    seed: int
+    out: Path
+    landmark_count: int = 4
+    landmark_error_mm: float = 1.5
+    max_tre_mm: float = 1.0
+    standard_ports: bool = False
+    keep_running: bool = False
+    ready_timeout_s: float = 30.0
+
+
+@dataclass
+class DemoResult:
+    report: dict[str, Any]
+    true_tre_mm: dict[str, float]
+    session_dir: Path | None
+    targets: int
+    elapsed_s: float
+    succeeded: bool
+    problems: list[str] = field(default_factory=list)
+
+
+def service_commands(
+    project: ComposeProject, network: LocalNetwork, options: DemoOptions
+) -> dict[str, list[str]]:
+    """The compose commands rewritten for this host, plus navdemo's documented overrides: the simulator's
+    --seed (and --model when one is given) and the registration service's --session-dir (under --out)."""
+    commands = {name: network.command(name) for name in SERVICE_ORDER}
+    commands[SIM] = with_option(commands[SIM], "--seed", str(options.seed))
+    if options.model is not None:
+        commands[SIM] = with_option(commands[SIM], "--model", str(options.model))
+    if option_value(commands[REGISTRATION], "--session-dir") is None:
+        commands[REGISTRATION] = with_option(commands[REGISTRATION], "--session-dir", str(options.out))
+    return commands
+
+
+def bundled_model() -> Path:
+    return Path(__file__).resolve().parent.parent / "registration_service" / "data" / "ProximalFemur.ply"
+
+
+class Demo:
+    def __init__(
+        self,
+        project: ComposeProject,
+        options: DemoOptions,
+        *,
+        bin_dir: Path,
+        say: Callable[[str], None] = print,
+    ) -> None:
+        self.project = project
+        self.options = options
+        self.bin_dir = bin_dir
+        self._say = say
+        self._t0 = time.monotonic()
+        self.network = LocalNetwork(
+            project,
+            profiles=("sim",),
+            bin_dir=bin_dir,
+            volume_dirs={SESSIONS_VOLUME: options.out},
+            standard_ports=options.standard_ports,
+        )
+        self.processes: list[ManagedProcess] = []
+        self.commands = service_commands(project, self.network, options)
+
+    def say(self, text: str) -> None:
+        self._say(f"[{time.monotonic() - self._t0:5.1f} s] {text}")
+
+    # --- processes -------------------------------------------------------------------------------------
+    def _start(self, name: str) -> ManagedProcess:
+        env = self.network.environment(name, os.environ)
+        env["PATH"] = f"{self.bin_dir}{os.pathsep}{env.get('PATH', '')}"
+        proc = ManagedProcess(
+            name,
+            self.commands[name],
+            log_path=self.options.out / "logs" / f"{name}.log",
+            env=env,
+            cwd=self.project.path.parent,
+        )
+        proc.start()
+        self.processes.append(proc)
+        return proc
+
+    def _wait_ready(self, proc: ManagedProcess) -> None:
+        waited = proc.wait_ready(self.network.healthcheck(proc.name), self.options.ready_timeout_s)
+        ports = ", ".join(
+            f"{port}" for (service, _), port in self.network.ports.items() if service == proc.name
+        )
+        self.say(f"{proc.name} ready (pid {proc.pid}, port {ports}, {waited:.1f} s)")
+
+    def start_services(self) -> None:
+        sim = self._start(SIM)
+        self._wait_ready(sim)
+        tracker = self._start(TRACKER)
+        registration = self._start(REGISTRATION)  # it reconnects to tracker-server by itself
+        self._wait_ready(tracker)
+        self._wait_ready(registration)
+
+    def stop_services(self) -> None:
+        for proc in reversed(self.processes):
+            code = proc.stop()
+            logger.debug("%s stopped with code %s", proc.name, code)
+        self.processes.clear()
+
+    def check_alive(self) -> None:
+        for proc in self.processes:
+            if not proc.alive():
+                raise DemoFailure(f"{proc.name} exited with code {proc.returncode()}:\n{proc.log_tail()}")
+
+    # --- the workflow ----------------------------------------------------------------------------------
+    def _regctl(self) -> Regctl:
+        host, port = self.network.endpoint(REGISTRATION, REGISTRATION_PORT)
+        return Regctl(self.bin_dir / "regctl", host, port)
+
+    def _collect(self, regctl: Regctl, command: str, attempts: int = 4, **attributes: object) -> str:
+        """A collect command, retried while the service says the stylus is not yet still or seen."""
+        last = ""
+        for _ in range(attempts):
+            self.check_alive()
+            outcome = regctl.run(command, **attributes)
+            if outcome.ok:
+                return outcome.message
+            last = outcome.message or outcome.stderr.strip()
+            logger.info("%s refused (%s); retrying", command, last)
+            time.sleep(0.3)
+        raise DemoFailure(f"{command} {attributes or ''} kept failing: {last}")
+
+    def run_workflow(self) -> DemoResult:
+        from registration_service.io.mesh import load_mesh
+        from registration_service.io.points import load_points, write_markups_json
+
+        opts = self.options
+        rng = np.random.default_rng(opts.seed)
+        model_path = opts.model or bundled_model()
+        mesh = load_mesh(model_path)
+        surface = planning.prepare_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+        if opts.landmarks is not None:
+            plan = load_points(opts.landmarks)
+            planned = np.asarray(plan.positions, dtype=np.float64)
+            labels = list(plan.labels)
+            plan_path = opts.landmarks
+        else:
+            planned = planning.choose_landmarks(surface, opts.landmark_count, rng)
+            labels = [f"L-{i + 1}" for i in range(len(planned))]
+            plan_path = opts.out / "PlannedLandmarks.mrk.json"
+            write_markups_json(plan_path, labels, planned, name="PlannedLandmarks")
+        self.say(f"model {model_path.name}: {len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles")
+
+        regctl = self._regctl()
+        host, port = self.network.endpoint(SIM, SIM_CONTROL_PORT)
+        with SimControl(host, port) as sim:
+            regctl.check("SetModel", File=model_path)
+            regctl.check("SetPlannedLandmarks", File=plan_path)
+            self.say(
+                f"planned {len(planned)} landmarks ({'from ' + opts.landmarks.name if opts.landmarks else 'farthest-point set on the exposed bone'})"
+            )
+            if opts.landmarks is None:
+                check = regctl.check("CheckPlan")
+                self.say(f"CheckPlan: {check.message}")
+
+            for i, point in enumerate(planned, start=1):
+                touched = planning.touched_point(surface, point, opts.landmark_error_mm, rng)
+                sim.place_tip(touched)
+                message = self._collect(regctl, "CollectLandmark", Index=i)
+                self.say(
+                    f"landmark {i}/{len(planned)} {labels[i - 1]}: touched {np.linalg.norm(touched - point):.1f} mm from plan; {message}"
+                )
+            outcome = regctl.check("RegisterLandmarks")
+            self.say(f"RegisterLandmarks: {outcome.message}")
+
+            points = planning.choose_surface_points(surface, opts.surface_points, rng, avoid=planned)
+            for i, point in enumerate(points, start=1):
+                sim.place_tip(point)
+                self._collect(regctl, "CollectSurfacePoint")
+                self.say(f"surface point {i}/{len(points)} collected")
+            outcome = regctl.check("RegisterSurface")
+            self.say(f"RegisterSurface: {outcome.message}")
+
+            report_reply = regctl.check("GetReport")
+            report = _parse_report(report_reply.message, report_reply.reply)
+            true_matrix = sim.reference_to_ras()
+
+        matrix = _result_matrix(report)
+        targets = planning.held_out_targets(surface, np.r_[planned, points])
+        tre = planning.error_summary(planning.target_errors(matrix, true_matrix, targets))
+        ground_truth = {"matrix": true_matrix.tolist(), "tre_mm": tre, "targets": len(targets)}
+        report["ground_truth"] = ground_truth
+        session_dir = self._write_ground_truth(ground_truth)
+        problems: list[str] = []
+        if report.get("status") != "ok":
+            problems.append(f"report status is {report.get('status')!r}")
+        if not tre["rms"] < opts.max_tre_mm:
+            problems.append(f"true TRE RMS {tre['rms']:.2f} mm is not under {opts.max_tre_mm:g} mm")
+        return DemoResult(
+            report, tre, session_dir, len(targets), time.monotonic() - self._t0, not problems, problems
+        )
+
+    def _write_ground_truth(self, ground_truth: dict[str, Any]) -> Path | None:
+        """Add the ground_truth block to the session's report JSON (and keep a copy beside it)."""
+        from registration_service.report import write_report
+
+        reports = sorted(
+            (
+                p
+                for p in self.options.out.rglob("*.json")
+                if p.name.endswith("report.json") and "logs" not in p.parts
+            ),
+            key=lambda p: p.stat().st_mtime,
+        )
+        if not reports:
+            logger.warning("no report JSON found under %s", self.options.out)
+            return None
+        path = reports[-1]
+        data = json.loads(path.read_text(encoding="utf-8"))
+        data["ground_truth"] = ground_truth
+        write_report(path, data)
+        (path.parent / "ground_truth.json").write_text(
+            json.dumps(ground_truth, indent=2) + "\n", encoding="utf-8"
+        )
+        return path.parent
+
+
+def _parse_report(message: str, reply: dict[str, Any]) -> dict[str, Any]:
+    for candidate in (reply.get("report"), message):
+        if isinstance(candidate, dict):
+            return candidate
+        if isinstance(candidate, str) and candidate.strip().startswith("{"):
+            parsed = json.loads(candidate)
+            if isinstance(parsed, dict):
+                return parsed
+    raise DemoFailure(f"GetReport did not return a report: {message[:200]!r}")
+
+
+def _result_matrix(report: dict[str, Any]) -> np.ndarray:
+    for key in ("surface_registration", "landmark_registration"):
+        block = report.get(key)
+        if isinstance(block, dict) and block.get("matrix") is not None:
+            return np.asarray(block["matrix"], dtype=np.float64)
+    raise DemoFailure("the report has no registration matrix")
+
+
+def format_table(result: DemoResult) -> str:
+    """The paper's error table beside the true target error."""
+    report = result.report
+    rows: list[tuple[str, dict[str, float]]] = []
+    landmark = report.get("landmark_registration") or {}
+    if landmark.get("residuals_mm"):
+        r = np.asarray(landmark["residuals_mm"], dtype=np.float64)
+        rows.append(("landmarks (FRE)", _stats(r)))
+    surface = report.get("surface_registration") or {}
+    if isinstance(surface.get("surface_distance_mm"), dict):
+        rows.append(
+            ("surface points to model", {k: float(v) for k, v in surface["surface_distance_mm"].items()})
+        )
+    lines = [
+        "",
+        "Registration error (mm)         mean    STD    RMS    max    min",
+    ]
+    for name, s in rows:
+        lines.append(
+            f"  {name:<28}{s.get('mean', np.nan):6.2f} {s.get('std', np.nan):6.2f} {s.get('rms', np.nan):6.2f}"
+            f" {s.get('max', np.nan):6.2f} {s.get('min', np.nan):6.2f}"
+        )
+    if report.get("expected_tre_mm") is not None:
+        lines.append(f"  expected TRE (from the noise model)  {float(report['expected_tre_mm']):.2f}")
+    tre = result.true_tre_mm
+    lines.append(
+        f"True target error at {result.targets} held-out model points: "
+        f"mean {tre['mean']:.2f}  RMS {tre['rms']:.2f}  max {tre['max']:.2f}"
+    )
+    if surface:
+        lines.append(
+            f"ICP: {surface.get('iterations')} iterations, converged {surface.get('converged')}; status {report.get('status')}"
+        )
+    for warning in report.get("warnings") or []:
+        lines.append(f"  warning: {warning}")
+    return "\n".join(lines)
+
+
+def _stats(values: np.ndarray) -> dict[str, float]:
+    return {
+        "mean": float(values.mean()),
+        "std": float(values.std()),
+        "rms": float(np.sqrt(np.mean(values**2))),
+        "max": float(values.max()),
+        "min": float(values.min()),
+    }
+
+
+__all__ = [
+    "Demo",
+    "DemoFailure",
+    "DemoOptions",
+    "DemoResult",
+    "RegctlError",
+    "format_table",
+    "service_commands",
+]

@@ -1,0 +1,136 @@
+"""Fixtures for the tracker-server tests: tool definition files and a scripted NDI byte peer."""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from pathlib import Path
+
+import pytest
+
+from protocols.ndi.commands import parse_command
+from protocols.ndi.replies import frame_reply
+from protocols.ndi.tracking import HandleStatus, ToolTransform, TrackingReply, encode_bx, encode_tx
+from tracker_server.config import DeviceUrl
+
+ROOT = Path(__file__).resolve().parents[2]
+
+STYLUS_MARKERS = [(0.0, 0.0, 0.0), (0.0, 0.0, 50.0), (0.0, 25.0, 100.0), (0.0, -25.0, 135.0)]
+REFERENCE_MARKERS = [(0.0, 0.0, 0.0), (0.0, 47.38, 28.99), (0.0, 0.0, 89.1), (0.0, -35.36, 35.36)]
+
+
+def make_rom(main_type: int, markers: Sequence[tuple[float, float, float]], part: str = "TEST") -> bytes:
+    """A 752-byte tool definition in the layout of ndi-capi.md §10."""
+    data = bytearray(752)
+    data[0:3] = b"NDI"
+    data[15] = main_type
+    data[24] = 90
+    data[28] = len(markers)
+    data[32] = 3
+    struct.pack_into("<f", data, 36, 0.75)
+    for i, xyz in enumerate(markers):
+        struct.pack_into("<3f", data, 72 + 12 * i, *xyz)
+        struct.pack_into("<3f", data, 312 + 12 * i, 1.0, 0.0, 0.0)
+    data[580:583] = b"NDI"
+    data[592 : 592 + len(part)] = part.encode()
+    data[655] = 41
+    struct.pack_into("<H", data, 4, sum(data[6:]) & 0xFFFF)
+    return bytes(data)
+
+
+@pytest.fixture
+def rom_dir(tmp_path: Path) -> Path:
+    roms = tmp_path / "roms"
+    roms.mkdir()
+    (roms / "stylus.rom").write_bytes(make_rom(2, STYLUS_MARKERS, "STYLUS"))
+    (roms / "reference.rom").write_bytes(make_rom(1, REFERENCE_MARKERS, "REFERENCE"))
+    return roms
+
+
+class ScriptedNdiPeer:
+    """An in-process byte peer for golden transcripts: records every byte written and answers each
+    command as ndi-capi.md §4 describes. It starts at an unknown speed, so INIT at 9600 is not answered
+    until a break resets it."""
+
+    def __init__(self, url: DeviceUrl, main_types: Sequence[int], tx: bool = False) -> None:
+        self.url = url
+        self.written: list[bytes] = []
+        self.events: list[str] = []
+        self._main_types = list(main_types)
+        self._pending = bytearray()
+        self._after_break = False
+        self._next_handle = 1
+        self._tracking = False
+        self._frame = 100
+        self._tx = tx
+        self.is_open = False
+
+    @property
+    def is_serial(self) -> bool:
+        return self.url.is_serial
+
+    def open(self) -> None:
+        self.is_open = True
+        self.events.append("open")
+
+    def close(self) -> None:
+        self.is_open = False
+        self.events.append("close")
+
+    def send_break(self) -> None:
+        self.events.append("break")
+        self._after_break = True
+        self._pending += frame_reply("RESET")
+
+    def set_baud(self, baud: int) -> None:
+        self.events.append(f"baud {baud}")
+
+    def discard_input(self) -> None:
+        self._pending.clear()
+
+    def read(self, max_bytes: int, timeout_s: float) -> bytes:
+        out = bytes(self._pending[:max_bytes])
+        del self._pending[:max_bytes]
+        return out
+
+    def write(self, data: bytes) -> None:
+        self.written.append(data)
+        command = parse_command(data)
+        reply = self._answer(command.name, command.params)
+        if reply is not None:
+            self._pending += reply
+
+    def _answer(self, name: str, params: str) -> bytes | None:
+        handles = len(self._main_types)
+        if name == "INIT":
+            return frame_reply("OKAY") if self._after_break else None
+        if name == "PHSR":
+            if params == "01":
+                return frame_reply("00")
+            status = {"02": "001", "03": "011"}[params]
+            return frame_reply(f"{handles:02X}" + "".join(f"{h:02X}{status}" for h in range(1, handles + 1)))
+        if name == "PHRQ":
+            handle = self._next_handle
+            self._next_handle += 1
+            return frame_reply(f"{handle:02X}")
+        if name == "PHINF":
+            handle = int(params[:2], 16)
+            return frame_reply(
+                f"{self._main_types[handle - 1]:02X}000000" + "NDI".ljust(12) + "001" + "1234ABCD31"
+            )
+        if name == "VER":
+            return frame_reply("Polaris Vicra Control Firmware\nFreeze Tag: Scripted peer 001")
+        if name in ("TSTART", "TSTOP"):
+            self._tracking = name == "TSTART"
+            return frame_reply("OKAY")
+        if name in ("BX", "TX"):
+            self._frame += 1
+            tools = [
+                ToolTransform(
+                    1, HandleStatus.VALID, (1.0, 0.0, 0.0, 0.0), (10.0, 20.0, -900.0), 0.1, 0x31, self._frame
+                ),
+                ToolTransform(2, HandleStatus.MISSING, port_status=0x31, frame=self._frame),
+            ][:handles]
+            reply = TrackingReply(tuple(tools), 0)
+            return encode_tx(reply) if name == "TX" else encode_bx(reply)
+        return frame_reply("OKAY")

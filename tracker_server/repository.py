@@ -1,0 +1,181 @@
+"""Named-transform repository: ``FromToTo`` poses, inverse and chained look-ups (PLUS §2.3, §2.4.1).
+
+A :class:`Pose` is a frozen value: a 4x4 float64 matrix in mm, a :class:`ToolStatus`, the tracker frame
+number and the acquisition timestamp (UTC seconds). A pose whose status is not OK always carries the
+identity matrix, never NaNs or a stale matrix.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tracker_server.config import split_transform_name
+
+
+class ToolStatus(enum.IntEnum):
+    """PLUS/IGSIO tool status; a chain's status is the maximum of its parts (IGSIO igsioCommon.h)."""
+
+    UNKNOWN = 0
+    OK = 1
+    MISSING = 2
+    OUT_OF_VIEW = 3
+    OUT_OF_VOLUME = 4
+    SWITCH1_IS_ON = 5
+    SWITCH2_IS_ON = 6
+    SWITCH3_IS_ON = 7
+    REQ_TIMEOUT = 8
+    INVALID = 9
+    PATH_NOT_FOUND = 10
+
+
+_IDENTITY = np.eye(4)
+_IDENTITY.setflags(write=False)
+
+
+def _frozen(matrix: np.ndarray) -> np.ndarray:
+    out = np.array(matrix, dtype=np.float64, copy=True)
+    if out.shape != (4, 4):
+        raise ValueError(f"pose matrix must be 4x4, got {out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError("pose matrix contains NaN or infinity")
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One transform value. ``matrix`` maps points in the From frame into the To frame (mm)."""
+
+    matrix: np.ndarray = field(default_factory=lambda: _IDENTITY)
+    status: ToolStatus = ToolStatus.OK
+    frame: int = 0
+    timestamp: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.status is not ToolStatus.OK:
+            object.__setattr__(self, "matrix", _IDENTITY)
+        elif self.matrix is not _IDENTITY:
+            object.__setattr__(self, "matrix", _frozen(self.matrix))
+
+    @property
+    def valid(self) -> bool:
+        return self.status is ToolStatus.OK
+
+    @classmethod
+    def invalid(cls, status: ToolStatus, frame: int = 0, timestamp: float = 0.0) -> Pose:
+        return cls(_IDENTITY, status, frame, timestamp)
+
+
+def invert_rigid(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (R^T, -R^T t), exact for orthonormal R."""
+    out = np.eye(4)
+    rotation_t = matrix[:3, :3].T
+    out[:3, :3] = rotation_t
+    out[:3, 3] = -rotation_t @ matrix[:3, 3]
+    return out
+
+
+class TransformRepository:
+    """Holds ``FromToTo`` transforms and answers any name reachable by inverting and chaining them.
+
+    Persistent transforms (coordinate definitions, e.g. ``StylusTipToStylus``) stay across frames; per-frame
+    tool poses are replaced by :meth:`set_transform`.
+    """
+
+    def __init__(self) -> None:
+        # edges[(a, b)] = pose mapping a into b; both directions are stored.
+        self._edges: dict[tuple[str, str], Pose] = {}
+        self._neighbours: dict[str, set[str]] = {}
+        self._persistent: set[tuple[str, str]] = set()
+        self._paths: dict[tuple[str, str], list[str] | None] = {}
+
+    def set_transform(self, name: str, pose: Pose, persistent: bool = False) -> None:
+        parts = split_transform_name(name)
+        if parts is None:
+            raise ValueError(f"{name!r} is not a <From>To<To> transform name")
+        source, target = parts
+        if source == target:
+            raise ValueError(f"{name!r} maps a frame onto itself")
+        new_edge = (source, target) not in self._edges and (target, source) not in self._edges
+        if (target, source) in self._edges and (source, target) not in self._edges:
+            raise ValueError(
+                f"{name!r}: its inverse {target}To{source} is already defined; set that one instead"
+            )
+        self._edges[(source, target)] = pose
+        if persistent:
+            self._persistent.add((source, target))
+        if new_edge:
+            self._neighbours.setdefault(source, set()).add(target)
+            self._neighbours.setdefault(target, set()).add(source)
+            self._paths.clear()
+
+    def is_persistent(self, name: str) -> bool:
+        parts = split_transform_name(name)
+        return parts is not None and (parts in self._persistent or parts[::-1] in self._persistent)
+
+    def names(self) -> list[str]:
+        return [f"{a}To{b}" for a, b in self._edges]
+
+    def frames(self) -> set[str]:
+        return set(self._neighbours)
+
+    def _path(self, source: str, target: str) -> list[str] | None:
+        key = (source, target)
+        if key in self._paths:
+            return self._paths[key]
+        previous: dict[str, str] = {source: source}
+        queue = deque([source])
+        while queue:
+            node = queue.popleft()
+            if node == target:
+                break
+            for nxt in sorted(self._neighbours.get(node, ())):
+                if nxt not in previous:
+                    previous[nxt] = node
+                    queue.append(nxt)
+        path: list[str] | None = None
+        if target in previous and source in self._neighbours:
+            path = [target]
+            while path[-1] != source:
+                path.append(previous[path[-1]])
+            path.reverse()
+        self._paths[key] = path
+        return path
+
+    def _edge(self, a: str, b: str) -> tuple[np.ndarray, Pose]:
+        pose = self._edges.get((a, b))
+        if pose is not None:
+            return pose.matrix, pose
+        pose = self._edges[(b, a)]
+        return invert_rigid(pose.matrix), pose
+
+    def get(self, name: str) -> Pose:
+        """The pose for ``name``; status PATH_NOT_FOUND when no chain connects the two frames."""
+        parts = split_transform_name(name)
+        if parts is None:
+            raise ValueError(f"{name!r} is not a <From>To<To> transform name")
+        source, target = parts
+        path = self._path(source, target) if source != target else [source]
+        if path is None:
+            return Pose.invalid(ToolStatus.PATH_NOT_FOUND)
+        matrix = np.eye(4)
+        status = ToolStatus.UNKNOWN if len(path) > 1 else ToolStatus.OK
+        frame = 0
+        timestamp = 0.0
+        for a, b in zip(path, path[1:], strict=False):
+            edge_matrix, pose = self._edge(a, b)
+            matrix = edge_matrix @ matrix
+            status = max(status, pose.status)
+            frame = max(frame, pose.frame)
+            timestamp = max(timestamp, pose.timestamp)
+        if status is not ToolStatus.OK:
+            return Pose.invalid(ToolStatus(status), frame, timestamp)
+        return Pose(matrix, ToolStatus.OK, frame, timestamp)
+
+    def get_many(self, names: Iterable[str]) -> dict[str, Pose]:
+        return {name: self.get(name) for name in names}

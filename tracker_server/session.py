@@ -1,0 +1,420 @@
+"""The NDI Combined API session: reset, initialise, load tools, track, recover (ndi-capi.md §5.6).
+
+:class:`NdiSession` owns one :class:`~tracker_server.transport.Transport` and runs the blocking I/O in its
+own thread. Each new tracker frame is handed to ``on_frame`` (called from that thread) as a
+:class:`TrackerFrame`. Cable pulls, stalls, garbage, bad CRCs and device resets are recovered by
+reconnecting with capped exponential back-off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocols.ndi.commands import build_command, comm_params
+from protocols.ndi.errors import NdiDeviceError, NdiProtocolError, warning_text
+from protocols.ndi.replies import (
+    BinaryReply,
+    ErrorReply,
+    OkayReply,
+    Reply,
+    ReplyFramer,
+    ResetReply,
+    TextReply,
+    WarningReply,
+    parse_reply,
+)
+from protocols.ndi.tracking import (
+    PORT_ENABLED,
+    PORT_INITIALIZED,
+    PORT_OCCUPIED,
+    PORT_OUT_OF_VOLUME,
+    HandleStatus,
+    ToolTransform,
+    TrackingReply,
+    parse_bx_body,
+    parse_tx,
+    pose_matrix,
+)
+from tracker_server.config import ToolConfig, TrackerConfig
+from tracker_server.repository import ToolStatus
+from tracker_server.transport import Transport, TransportError
+
+logger = logging.getLogger(__name__)
+
+TRACE = 5  # below DEBUG: per-frame traffic
+logging.addLevelName(TRACE, "TRACE")
+
+PROBE_TIMEOUT_S = 0.3
+RESET_TIMEOUT_S = 5.0
+COMM_SETTLE_S = 0.1  # the device answers COMM at the old speed, then switches (§1: wait >= 100 ms)
+PVWR_CHUNK = 64
+PVWR_ATTEMPTS = 3
+BACKOFF_MIN_S = 0.05
+BACKOFF_MAX_S = 1.0
+MAX_CONSECUTIVE_BAD_REPLIES = 3
+PHINF_MAIN_TYPE_REFERENCE = 0x01
+
+
+class SessionError(Exception):
+    """The device did something the session cannot continue from; the session reconnects."""
+
+
+class DeviceResetError(SessionError):
+    """The device reset itself (unsolicited ``RESET``)."""
+
+
+class ReplyTimeout(SessionError):
+    """No complete reply within the configured time."""
+
+
+@dataclass(frozen=True)
+class ToolSample:
+    """One tool in one tracker frame: ToolToTracker (mm) when the status is OK, else None."""
+
+    tool_id: str
+    status: ToolStatus
+    matrix: np.ndarray | None
+    frame: int
+    error_mm: float
+    port_status: int
+
+
+@dataclass(frozen=True)
+class TrackerFrame:
+    """Everything one tracking reply said. ``acquired_utc`` is the wall clock at the end of the reply."""
+
+    frame: int
+    tools: tuple[ToolSample, ...]
+    system_status: int
+    acquired_utc: float
+    reply_end_perf: float
+
+
+def tool_status(entry: ToolTransform | None) -> ToolStatus:
+    """PLUS's mapping of an NDI handle to a tool status (openigtlink-plus.md §2.4.5)."""
+    if entry is None:
+        return ToolStatus.OUT_OF_VIEW
+    required = PORT_OCCUPIED | PORT_INITIALIZED | PORT_ENABLED
+    if entry.status is HandleStatus.DISABLED or (entry.port_status & required) != required:
+        return ToolStatus.MISSING
+    if entry.status is not HandleStatus.VALID:
+        return ToolStatus.OUT_OF_VIEW
+    if entry.port_status & PORT_OUT_OF_VOLUME:
+        return ToolStatus.OUT_OF_VOLUME
+    return ToolStatus.OK
+
+
+def parse_phsr(text: str) -> list[tuple[int, int]]:
+    """PHSR reply ``NN`` + NN x (``HH`` handle, ``SSS`` status) -> [(handle, status)] (§4)."""
+    try:
+        count = int(text[:2], 16)
+        entries = [
+            (int(text[2 + 5 * i : 4 + 5 * i], 16), int(text[4 + 5 * i : 7 + 5 * i], 16)) for i in range(count)
+        ]
+    except ValueError:
+        raise NdiProtocolError(f"PHSR reply is not hex: {text[:40]!r}") from None
+    if len(text) != 2 + 5 * count:
+        raise NdiProtocolError(f"PHSR reply says {count} handles but is {len(text)} characters long")
+    return entries
+
+
+class NdiSession:
+    """Drives one NDI tracker through ``transport``. Call :meth:`start`, later :meth:`stop`."""
+
+    def __init__(
+        self,
+        config: TrackerConfig,
+        transport: Transport,
+        on_frame: Callable[[TrackerFrame], None],
+        on_state: Callable[[str, str], None] | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self._config = config
+        self._transport = transport
+        self._on_frame = on_frame
+        self._on_state = on_state
+        self._clock = clock
+        self._framer = ReplyFramer()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._handles: dict[int, ToolConfig] = {}
+        self._timeout = config.device.reply_timeout_s
+        self._opened = False
+        self.state = "idle"
+        self.last_error = ""
+        self.frames_published = 0
+        self.reconnects = 0
+        self.firmware = ""
+
+    # ------------------------------------------------------------------ lifetime
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("session already started")
+        self._thread = threading.Thread(target=self.run, name="ndi-session", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    def _set_state(self, state: str, detail: str = "") -> None:
+        self.state = state
+        if self._on_state is not None:
+            self._on_state(state, detail)
+
+    def run(self) -> None:
+        """Connect, track, and reconnect with capped exponential back-off until :meth:`stop`."""
+        backoff = BACKOFF_MIN_S
+        attempt_failed = False
+        try:
+            while not self._stop.is_set():
+                try:
+                    self._set_state("connecting")
+                    self.connect()
+                    if attempt_failed:
+                        logger.info("tracker connection restored on %s", self._transport.url.text)
+                    attempt_failed = False
+                    backoff = BACKOFF_MIN_S
+                    self._set_state("tracking")
+                    self.track()
+                except (TransportError, NdiProtocolError, SessionError) as exc:
+                    self.last_error = str(exc)
+                    if not attempt_failed:
+                        logger.warning("tracker: %s; reconnecting", exc)
+                    else:
+                        logger.debug("tracker reconnect failed: %s", exc)
+                    attempt_failed = True
+                    self.reconnects += 1
+                    self._set_state("reconnecting", str(exc))
+                    self._close_port()
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, BACKOFF_MAX_S)
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        """TSTOP and COMM:00000 (back to 9600, so the next client finds the device as it was)."""
+        if self._opened:
+            for name, params in (("TSTOP", ""), ("COMM", "00000")):
+                if name == "COMM" and not self._transport.is_serial:
+                    continue
+                try:
+                    self.command(name, params)
+                except (TransportError, NdiProtocolError, SessionError) as exc:
+                    logger.debug("%s on shutdown: %s", name, exc)
+        self._close_port()
+        with contextlib.suppress(TransportError):
+            self._transport.close()
+        self._set_state("stopped")
+
+    def _close_port(self) -> None:
+        close_port = getattr(self._transport, "close_port", None)
+        try:
+            if close_port is not None:
+                close_port()
+            else:
+                self._transport.close()
+        except TransportError:
+            pass
+        self._opened = False
+
+    # ------------------------------------------------------------------ request / reply
+
+    def _read_reply(self, timeout_s: float, what: str) -> Reply:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise ReplyTimeout(f"{what}: no reply within {timeout_s:.2f} s")
+            data = self._transport.read(4096, remaining)
+            if not data:
+                continue
+            frames = self._framer.feed(data)
+            if frames:
+                if len(frames) > 1 or self._framer.pending:
+                    logger.debug("%s: %d extra bytes after the reply discarded", what, self._framer.pending)
+                    self._framer.clear()
+                return parse_reply(frames[0])
+
+    def command(self, name: str, params: str = "", timeout_s: float | None = None) -> Reply:
+        """Send one colon-form command and return its reply; ERRORxx raises :class:`NdiDeviceError`."""
+        self._framer.clear()
+        self._transport.write(build_command(name, params))
+        reply = self._read_reply(self._timeout if timeout_s is None else timeout_s, name)
+        if isinstance(reply, ErrorReply):
+            raise NdiDeviceError(reply.code, f"{name}:{params} -> {reply.text}")
+        if isinstance(reply, ResetReply) and name != "RESET":
+            raise DeviceResetError(f"device reset itself (RESET in reply to {name})")
+        if isinstance(reply, WarningReply):
+            logger.warning("%s: NDI warning 0x%02X: %s", name, reply.code, warning_text(reply.code))
+        return reply
+
+    def _text(self, name: str, params: str = "") -> str:
+        reply = self.command(name, params)
+        if not isinstance(reply, TextReply):
+            raise SessionError(f"{name}: expected a text reply, got {reply!r}")
+        return reply.text
+
+    def _okay(self, name: str, params: str = "", timeout_s: float | None = None) -> None:
+        reply = self.command(name, params, timeout_s)
+        if not isinstance(reply, OkayReply | WarningReply):
+            raise SessionError(f"{name}: expected OKAY, got {reply!r}")
+
+    # ------------------------------------------------------------------ set-up
+
+    def connect(self) -> None:
+        """Open the link and run the set-up sequence through TSTART."""
+        self._transport.open()
+        self._opened = True
+        self._framer.clear()
+        self.reset()
+        if self._transport.is_serial and self._transport.url.baud != 9600:
+            self._okay("COMM", comm_params(self._transport.url.baud))
+            time.sleep(COMM_SETTLE_S)
+            self._transport.set_baud(self._transport.url.baud)
+            time.sleep(COMM_SETTLE_S)
+        self.firmware = self._text("VER", "0")
+        logger.info("tracker firmware (VER 0): %s", " | ".join(self.firmware.splitlines()))
+        self.load_tools()
+        self._okay("TSTART")
+
+    def reset(self) -> None:
+        """Bring the device to a known, initialised state at 9600 baud (probe like ndicapi, §5.1)."""
+        if not self._transport.is_serial:
+            self._okay("INIT", timeout_s=max(self._timeout, RESET_TIMEOUT_S))
+            return
+        self._transport.set_baud(9600)
+        try:
+            self._transport.discard_input()
+            self._okay("INIT", timeout_s=PROBE_TIMEOUT_S)
+            return
+        except (NdiProtocolError, SessionError) as exc:
+            logger.debug("INIT at 9600 failed (%s); sending a serial break", exc)
+        self._transport.send_break()
+        self._framer.clear()
+        reply = self._read_reply(RESET_TIMEOUT_S, "break")
+        if not isinstance(reply, ResetReply):
+            raise SessionError(f"expected RESET after a serial break, got {reply!r}")
+        self._okay("INIT")
+
+    def load_tools(self) -> None:
+        for handle, _status in parse_phsr(self._text("PHSR", "01")):
+            self._okay("PHF", f"{handle:02X}")
+        self._handles = {}
+        for tool in self._config.tools:
+            text = self._text("PHRQ", "*********1****")
+            try:
+                handle = int(text[:2], 16)
+            except ValueError:
+                raise NdiProtocolError(f"PHRQ reply is not a handle: {text!r}") from None
+            self._write_srom(handle, tool)
+            self._handles[handle] = tool
+        for handle, _status in parse_phsr(self._text("PHSR", "02")):
+            self._okay("PINIT", f"{handle:02X}")
+        for handle, _status in parse_phsr(self._text("PHSR", "03")):
+            info = self._text("PHINF", f"{handle:02X}0001")
+            try:
+                main_type = int(info[:2], 16)
+            except ValueError:
+                raise NdiProtocolError(f"PHINF reply has no tool type: {info[:20]!r}") from None
+            priority = "S" if main_type == PHINF_MAIN_TYPE_REFERENCE else "D"
+            self._okay("PENA", f"{handle:02X}{priority}")
+        logger.info(
+            "tools enabled: %s",
+            ", ".join(f"{tool.id}=handle {handle:02X}" for handle, tool in self._handles.items()),
+        )
+
+    def _write_srom(self, handle: int, tool: ToolConfig) -> None:
+        data = tool.rom_bytes
+        chunks = math.ceil(len(data) / PVWR_CHUNK)
+        for index in range(chunks):
+            block = data[index * PVWR_CHUNK : (index + 1) * PVWR_CHUNK].ljust(PVWR_CHUNK, b"\0")
+            params = f"{handle:02X}{index * PVWR_CHUNK:04X}{block.hex().upper()}"
+            for attempt in range(1, PVWR_ATTEMPTS + 1):
+                try:
+                    self._okay("PVWR", params)
+                    break
+                except (NdiProtocolError, ReplyTimeout) as exc:
+                    if attempt == PVWR_ATTEMPTS:
+                        raise SessionError(f"PVWR of {tool.id} block {index} failed: {exc}") from exc
+                    logger.debug("PVWR %s block %d attempt %d: %s", tool.id, index, attempt, exc)
+                    self._transport.discard_input()
+
+    # ------------------------------------------------------------------ tracking
+
+    def poll(self) -> TrackingReply:
+        reply_kind = self._config.device.tracking_reply
+        reply = self.command(reply_kind, "0801")
+        if reply_kind == "BX":
+            if not isinstance(reply, BinaryReply):
+                raise SessionError(f"BX: expected a binary reply, got {reply!r}")
+            return parse_bx_body(reply.payload)
+        if not isinstance(reply, TextReply):
+            raise SessionError(f"TX: expected a text reply, got {reply!r}")
+        return parse_tx(reply.text)
+
+    def frame_from_reply(self, reply: TrackingReply, reply_end_perf: float) -> TrackerFrame:
+        samples = []
+        frame = 0
+        for handle, tool in self._handles.items():
+            entry = reply.tool(handle)
+            status = tool_status(entry)
+            matrix = pose_matrix(entry) if status is ToolStatus.OK and entry is not None else None
+            if entry is not None:
+                frame = max(frame, entry.frame)
+            samples.append(
+                ToolSample(
+                    tool.id,
+                    status,
+                    matrix,
+                    entry.frame if entry is not None else 0,
+                    float(entry.error) if entry is not None and entry.error is not None else 0.0,
+                    entry.port_status if entry is not None else 0,
+                )
+            )
+        return TrackerFrame(frame, tuple(samples), reply.system_status, self._clock(), reply_end_perf)
+
+    def track(self) -> None:
+        """Poll at twice the device rate and hand on each new frame number once."""
+        period = 1.0 / (2.0 * self._config.device.rate_hz)
+        last_frame: int | None = None
+        bad_replies = 0
+        next_poll = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                reply = self.poll()
+                bad_replies = 0
+            except (NdiDeviceError, DeviceResetError, TransportError, ReplyTimeout):
+                raise
+            except (NdiProtocolError, SessionError) as exc:
+                bad_replies += 1
+                if bad_replies >= MAX_CONSECUTIVE_BAD_REPLIES:
+                    raise SessionError(f"{bad_replies} bad tracking replies in a row, last: {exc}") from exc
+                logger.debug("bad tracking reply (%s); retrying", exc)
+                self._framer.clear()
+                self._transport.discard_input()
+                continue
+            reply_end = time.perf_counter()
+            tracker_frame = self.frame_from_reply(reply, reply_end)
+            if tracker_frame.frame != last_frame or not any(t.frame for t in tracker_frame.tools):
+                last_frame = tracker_frame.frame
+                self.frames_published += 1
+                logger.log(TRACE, "frame %d", tracker_frame.frame)
+                self._on_frame(tracker_frame)
+            next_poll += period
+            delay = next_poll - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_poll = time.monotonic()

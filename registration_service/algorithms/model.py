@@ -1,0 +1,149 @@
+"""A bone model prepared once for registration: face normals, areas and open3d's closest-point index.
+
+open3d's ``RaycastingScene`` (a BVH over the triangles) answers exact closest-point-on-triangle queries; it is
+built once here and reused by every registration on the model.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import ArrayLike, NDArray
+
+from ._checks import as_points
+from .errors import RegistrationInputError
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+TRE_SAMPLE_SIZE = 512  # vertices kept for worst-case expected TRE over the model
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedModel:
+    """Immutable triangle mesh (mm, model RAS) with what registrations on it need, computed once."""
+
+    vertices: FloatArray  # (N, 3)
+    triangles: IntArray  # (M, 3), degenerate faces removed
+    face_normals: FloatArray  # (M, 3) unit
+    face_areas: FloatArray  # (M,) mm²
+    centroid: FloatArray  # (3,) area-weighted surface centroid: the "model centre" for expected TRE
+    diameter_mm: float  # bounding-box diagonal
+    tre_sample: FloatArray  # (K, 3) spread vertices for the worst expected TRE over the model
+    removed_faces: int  # degenerate (zero-area) faces dropped at preparation
+    _scene: Any = field(repr=False)
+
+    @property
+    def face_count(self) -> int:
+        return int(self.triangles.shape[0])
+
+    def closest_points(self, points: FloatArray) -> tuple[FloatArray, IntArray]:
+        """Exact closest points on the mesh (N, 3) and the index of the triangle each lies on (N,)."""
+        query = _tensor(np.ascontiguousarray(points, dtype=np.float32))
+        answer = self._scene.compute_closest_points(query)
+        closest = answer["points"].numpy().astype(np.float64)
+        faces = answer["primitive_ids"].numpy().astype(np.int64)
+        return closest, faces
+
+
+def prepare_model(vertices: ArrayLike, triangles: ArrayLike) -> PreparedModel:
+    """Validate a triangle mesh and build its normals and closest-point index (RegistrationInputError if broken)."""
+    points = as_points("model vertices", vertices, min_count=3)
+    try:
+        faces = np.asarray(triangles)
+    except (TypeError, ValueError) as error:
+        raise RegistrationInputError(f"model triangles: not an integer array ({error})") from error
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
+        raise RegistrationInputError(
+            f"model triangles: expected a non-empty (M, 3) array, got shape {faces.shape}"
+        )
+    if not np.issubdtype(faces.dtype, np.integer) and (
+        not np.issubdtype(faces.dtype, np.floating) or not np.all(np.isfinite(faces)) or np.any(faces % 1)
+    ):
+        raise RegistrationInputError("model triangles: vertex indices must be integers")
+    faces = faces.astype(np.int64)
+    out_of_range = np.flatnonzero(((faces < 0) | (faces >= points.shape[0])).any(axis=1))
+    if out_of_range.size:
+        raise RegistrationInputError(
+            f"model triangles: {out_of_range.size} face(s) (first: face {int(out_of_range[0])}) index vertices "
+            f"outside 0..{points.shape[0] - 1}"
+        )
+    corners = points[faces]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    doubled_area = np.linalg.norm(cross, axis=1)
+    scale = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    keep = doubled_area > 1e-12 * max(scale, 1.0) ** 2
+    if not keep.any():
+        raise RegistrationInputError("model triangles: every face is degenerate (zero area)")
+    removed = int((~keep).sum())
+    if removed:
+        log.info("model: dropped %d degenerate face(s) of %d", removed, faces.shape[0])
+    faces, cross, doubled_area = faces[keep], cross[keep], doubled_area[keep]
+    normals = cross / doubled_area[:, None]
+    areas = doubled_area / 2.0
+    face_centres = points[faces].mean(axis=1)
+    centroid = (areas @ face_centres) / areas.sum()
+
+    used = np.unique(faces)
+    rng = np.random.default_rng(0)
+    sample = points[rng.choice(used, size=min(TRE_SAMPLE_SIZE, used.size), replace=False)]
+
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = _tensor(points.astype(np.float32))
+    mesh.triangle.indices = _tensor(faces.astype(np.int32))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    scene.compute_closest_points(_tensor(points[:1].astype(np.float32)))  # builds the BVH now, not later
+
+    return PreparedModel(
+        vertices=_frozen(points),
+        triangles=_frozen(faces),
+        face_normals=_frozen(normals),
+        face_areas=_frozen(areas),
+        centroid=_frozen(centroid),
+        diameter_mm=scale,
+        tre_sample=_frozen(sample),
+        removed_faces=removed,
+        _scene=scene,
+    )
+
+
+def surface_distances(model: PreparedModel, points_in_model_space: ArrayLike) -> FloatArray:
+    """Exact unsigned distance (mm) from each point to the nearest point on the model's triangles."""
+    points = as_points("points", points_in_model_space)
+    if points.shape[0] == 0:
+        return np.zeros(0)
+    closest, _ = model.closest_points(points)
+    return np.asarray(np.linalg.norm(points - closest, axis=1), dtype=np.float64)
+
+
+def distance_stats(distances: ArrayLike) -> dict[str, float]:
+    """The error table: mean, std (population), rms, max, min of distances (mm)."""
+    d = np.asarray(distances, dtype=np.float64).reshape(-1)
+    if d.size == 0:
+        raise RegistrationInputError("distance_stats: no distances given")
+    if not np.isfinite(d).all():
+        raise RegistrationInputError("distance_stats: distances contain NaN or infinity")
+    return {
+        "mean": float(d.mean()),
+        "std": float(d.std()),
+        "rms": float(np.sqrt((d**2).mean())),
+        "max": float(d.max()),
+        "min": float(d.min()),
+    }
+
+
+def _frozen(array: NDArray[Any]) -> NDArray[Any]:
+    array = np.ascontiguousarray(array)
+    array.flags.writeable = False
+    return array
+
+
+def _tensor(array: NDArray[Any]) -> Any:
+    tensor_type: Any = o3d.core.Tensor
+    return tensor_type(np.ascontiguousarray(array))

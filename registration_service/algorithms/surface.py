@@ -1,0 +1,497 @@
+"""Robust joint landmark + surface registration (point-to-plane Gauss-Newton / IRLS on the exact mesh).
+
+The pose T (reference frame -> model RAS) minimises, in χ² units,
+
+    F(T) = Σ_i 2ρ(r_i; c) / σ_s²  +  Σ_j |T m_j − p_j|² / σ_l²
+
+where r_i = n_i · (T s_i − q_i) is the point-to-plane residual of surface point s_i against the exact closest
+point q_i on the triangle mesh (normal n_i of the triangle q_i lies on), ρ is Tukey's biweight with cut-off
+c = 4.685 · max(1.4826 · median|r|, σ_s) (so the kernel follows the residuals while the fit settles and never
+shrinks below the tracker noise), σ_s = tracker noise / √3 (per-axis) and σ_l = landmark error / √3. Keeping the
+landmarks in the objective, weighted by their localisation error, is what stops a few surface points from
+sliding the bone along itself. Each iteration solves the 6x6 normal equations for ξ = (ω, v) applied about the
+model centre c₀: x' = exp(ω)(x − c₀) + c₀ + v. Several starts (the initial pose and rotations of it about the
+landmark centroid) run in one batched query per iteration; the lowest F wins, and near-equal objectives at
+distinct poses are reported as ambiguous. The covariance of the estimate, (JᵀWJ)⁻¹ with W from the noise
+models, gives the expected TRE.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._checks import as_matrix, as_points, as_positive, check_spread
+from .errors import RegistrationInputError
+from .model import PreparedModel, distance_stats
+from .paired_point import register_paired_points
+from .rigid import apply, homogeneous, rotation_from_vector, skew
+from .tre import tre_from_covariance, weakest_direction
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+TUKEY_C = 4.685  # 95% efficiency at the Gaussian (Holland & Welsch 1977)
+MAD_TO_SIGMA = 1.4826
+# Two minima whose objectives differ by less than this (χ² units) cannot be told apart by the data.
+AMBIGUITY_CHI2 = 4.0
+
+
+@dataclass(frozen=True)
+class SurfaceOptions:
+    """Tunable parts of ``register_surface`` (all thresholds in mm)."""
+
+    max_iterations: int = 30
+    tolerance_mm: float = 1e-3  # convergence: largest displacement of the model by the last step
+    start_rotations_deg: tuple[float, ...] = (4.0,)  # each angle adds 6 starts (± about x, y, z)
+    robust: bool = True
+    max_outlier_fraction: float = 0.2
+    max_expected_tre_mm: float = 2.0  # failed above this (at the model centre)
+    warn_expected_tre_mm: float = 1.0  # warned above this (worst over the model)
+    residual_rms_factor: float = 3.0  # failed if the inlier RMS distance exceeds this x the per-axis noise
+    landmark_fail_factor: float = 3.0  # failed if a landmark residual exceeds this x the landmark error
+    landmark_warn_factor: float = 2.0
+    ambiguity_mm: float = 1.0  # poses further apart than this (worst over the model) count as distinct
+    max_condition: float = 1e8  # failed when the scaled information matrix is this ill-conditioned
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceResult:
+    """Outcome of ``register_surface``: the pose and every quality figure needed to judge it."""
+
+    matrix: FloatArray  # 4x4, measured (reference frame) -> model RAS
+    iterations: int
+    converged: bool
+    surface_distance_mm: dict[str, float]  # error table over all surface points (exact distances)
+    residuals_mm: FloatArray  # (N,) exact distance of each surface point to the model after the fit
+    outlier_indices: tuple[int, ...]  # 0-based indices into the surface points
+    landmark_residuals_mm: FloatArray  # (L,)
+    fre_rms_mm: float  # RMS landmark residual after the joint fit (0.0 without landmarks)
+    expected_tre_mm: float  # at the model centre
+    weakest_direction: FloatArray  # (3,) unit, direction of largest uncertainty at the model centre
+    expected_tre_max_mm: float  # worst over the model's vertices
+    ambiguous: bool
+    warnings: tuple[str, ...]
+    status: str  # "ok" | "failed"
+    timing_ms: dict[str, float]
+    inlier_distance_mm: dict[str, float] = field(default_factory=dict)
+    initial_matrix: FloatArray = field(default_factory=lambda: np.eye(4))
+    covariance: FloatArray = field(
+        default_factory=lambda: np.zeros((6, 6))
+    )  # of (ω rad, v mm) about the centre
+    objective: float = 0.0  # F at the solution, χ² units
+    starts: int = 1
+
+
+def register_surface(
+    model: PreparedModel,
+    surface_points: ArrayLike,
+    landmarks_measured: ArrayLike | None,
+    landmarks_planned: ArrayLike | None,
+    *,
+    initial: ArrayLike | None = None,
+    tracker_noise_mm: float = 0.25,
+    landmark_error_mm: float = 1.5,
+    max_iterations: int | None = None,
+    **options: Any,
+) -> SurfaceResult:
+    """Register surface points (and landmarks) onto ``model``; see the module docstring for the objective.
+
+    ``surface_points`` and ``landmarks_measured`` are in the reference frame, ``landmarks_planned`` in model RAS
+    (same order). Without ``initial`` the landmarks' paired-point fit starts the search. Landmarks may be left
+    out (None) only when ``initial`` is given. ``tracker_noise_mm`` and ``landmark_error_mm`` are RMS 3D errors.
+    Options: the fields of ``SurfaceOptions``. Raises RegistrationInputError for unusable input.
+    """
+    started = time.perf_counter()
+    opts = _options(options, max_iterations)
+    surface = as_points("surface points", surface_points, min_count=3)
+    has_landmarks = landmarks_measured is not None and np.size(landmarks_measured) > 0
+    if landmarks_measured is not None and has_landmarks:
+        measured = as_points("measured landmarks", landmarks_measured, min_count=3)
+        planned = as_points(
+            "planned landmarks", np.zeros((0, 3)) if landmarks_planned is None else landmarks_planned
+        )
+        if measured.shape[0] != planned.shape[0]:
+            raise RegistrationInputError(
+                f"{measured.shape[0]} measured landmarks but {planned.shape[0]} planned landmarks"
+            )
+    elif initial is None:
+        raise RegistrationInputError("surface registration needs landmarks, an initial pose, or both")
+    else:
+        measured = planned = np.zeros((0, 3))
+    noise = as_positive("tracker_noise_mm", tracker_noise_mm)
+    landmark_error = as_positive("landmark_error_mm", landmark_error_mm)
+    if not has_landmarks:
+        check_spread("surface points", surface)
+
+    warnings: list[str] = []
+    if initial is not None:
+        start = as_matrix("initial", initial)
+    else:
+        paired = register_paired_points(measured, planned, fle_mm=landmark_error)
+        start = paired.matrix
+        warnings.extend(f"landmarks: {text}" for text in paired.warnings)
+    initialised = time.perf_counter()
+
+    sigma_s = noise / np.sqrt(3.0)
+    sigma_l = landmark_error / np.sqrt(3.0)
+    centre = np.asarray(model.centroid, dtype=np.float64)
+    pivot = planned.mean(axis=0) if has_landmarks else apply(start, surface).mean(axis=0)
+    probes = _probe_points(model, planned)
+
+    rotations, translations = _starts(start, pivot, opts.start_rotations_deg)
+    solver = _Solver(model, surface, measured, planned, centre, sigma_s, sigma_l, opts.robust)
+    rotations, translations, iterations, converged = solver.run(rotations, translations, opts, probes)
+    iterated = time.perf_counter()
+
+    final = solver.evaluate(rotations, translations)
+    objectives = final["objective"]
+    best = int(np.argmin(objectives))
+    matrix = homogeneous(rotations[best], translations[best])
+    distances = final["distance"][best]
+    cut = final["cut"][best]
+    inliers = np.abs(final["residual"][best]) < cut if opts.robust else np.ones(surface.shape[0], dtype=bool)
+    outliers = tuple(int(i) for i in np.flatnonzero(~inliers))
+
+    information = solver.information(final["jacobian"][best], inliers)
+    condition = _scaled_condition(information, model.diameter_mm)
+    covariance = np.asarray(np.linalg.pinv(information), dtype=np.float64)
+    expected_centre = float(np.sqrt(max(np.trace(covariance[3:, 3:]), 0.0)))
+    direction, _ = weakest_direction(covariance)
+    expected_max = float(tre_from_covariance(covariance, centre, model.tre_sample).max())
+
+    ambiguous = False
+    for k in range(len(objectives)):
+        if k == best or objectives[k] - objectives[best] >= AMBIGUITY_CHI2:
+            continue
+        other = homogeneous(rotations[k], translations[k])
+        apart = float(np.linalg.norm(apply(other, _unmap(matrix, probes)) - probes, axis=1).max())
+        if apart > max(opts.ambiguity_mm, 3.0 * expected_max):
+            ambiguous = True
+            warnings.append(
+                f"ambiguous: another pose {apart:.1f} mm away fits almost as well (objective "
+                f"{objectives[k]:.1f} vs {objectives[best]:.1f}); collect points on other parts of the bone"
+            )
+            break
+
+    landmark_residuals = (
+        np.linalg.norm(apply(matrix, measured) - planned, axis=1) if has_landmarks else np.zeros(0)
+    )
+    status = _gate(
+        opts,
+        warnings,
+        surface_count=surface.shape[0],
+        outliers=outliers,
+        inlier_distances=distances[inliers],
+        sigma_s=sigma_s,
+        landmark_residuals=landmark_residuals,
+        landmark_error=landmark_error,
+        expected_centre=expected_centre,
+        expected_max=expected_max,
+        ambiguous=ambiguous,
+        condition=condition,
+        converged=bool(converged[best]),
+        iterations=iterations,
+    )
+    finished = time.perf_counter()
+    timing = {
+        "initialisation": (initialised - started) * 1e3,
+        "iterations": (iterated - initialised) * 1e3,
+        "quality": (finished - iterated) * 1e3,
+        "total": (finished - started) * 1e3,
+    }
+    log.debug(
+        "surface registration: %d points, %d iterations, status %s, expected TRE %.2f mm, %.1f ms",
+        surface.shape[0],
+        iterations,
+        status,
+        expected_centre,
+        timing["total"],
+    )
+    return SurfaceResult(
+        matrix=matrix,
+        iterations=iterations,
+        converged=bool(converged[best]),
+        surface_distance_mm=distance_stats(distances),
+        residuals_mm=distances,
+        outlier_indices=outliers,
+        landmark_residuals_mm=landmark_residuals,
+        fre_rms_mm=float(np.sqrt(np.mean(landmark_residuals**2))) if has_landmarks else 0.0,
+        expected_tre_mm=expected_centre,
+        weakest_direction=direction,
+        expected_tre_max_mm=expected_max,
+        ambiguous=ambiguous,
+        warnings=tuple(warnings),
+        status=status,
+        timing_ms=timing,
+        inlier_distance_mm=distance_stats(distances[inliers]) if inliers.any() else {},
+        initial_matrix=start,
+        covariance=covariance,
+        objective=float(objectives[best]),
+        starts=len(objectives),
+    )
+
+
+class _Solver:
+    """Batched Gauss-Newton over K candidate poses at once (one closest-point query per iteration)."""
+
+    def __init__(
+        self,
+        model: PreparedModel,
+        surface: FloatArray,
+        measured: FloatArray,
+        planned: FloatArray,
+        centre: FloatArray,
+        sigma_s: float,
+        sigma_l: float,
+        robust: bool,
+    ) -> None:
+        self.model = model
+        self.surface = surface
+        self.measured = measured
+        self.planned = planned
+        self.centre = centre
+        self.w_s = 1.0 / sigma_s**2
+        self.w_l = 1.0 / sigma_l**2
+        self.sigma_s = sigma_s
+        self.robust = robust
+
+    def _surface_terms(self, rotations: FloatArray, translations: FloatArray) -> dict[str, FloatArray]:
+        mapped = np.einsum("kij,nj->kni", rotations, self.surface) + translations[:, None, :]
+        count, points = mapped.shape[:2]
+        closest, faces = self.model.closest_points(mapped.reshape(-1, 3))
+        closest = closest.reshape(count, points, 3)
+        normals = self.model.face_normals[faces].reshape(count, points, 3)
+        offset = mapped - closest
+        residual = np.einsum("kni,kni->kn", normals, offset)
+        jacobian = np.concatenate([np.cross(mapped - self.centre, normals), normals], axis=2)
+        scale = np.maximum(MAD_TO_SIGMA * np.median(np.abs(residual), axis=1), self.sigma_s)
+        cut = TUKEY_C * scale
+        return {
+            "residual": residual,
+            "distance": np.linalg.norm(offset, axis=2),
+            "jacobian": jacobian,
+            "cut": cut,
+        }
+
+    def _landmark_terms(
+        self, rotations: FloatArray, translations: FloatArray
+    ) -> tuple[FloatArray, FloatArray] | None:
+        if self.measured.shape[0] == 0:
+            return None
+        mapped = np.einsum("kij,lj->kli", rotations, self.measured) + translations[:, None, :]
+        error = mapped - self.planned
+        jacobian = np.empty((*mapped.shape, 6))
+        jacobian[..., :3] = -skew(mapped - self.centre)
+        jacobian[..., 3:] = np.eye(3)
+        return error, jacobian
+
+    def _weights(self, residual: FloatArray, cut: FloatArray) -> FloatArray:
+        if not self.robust:
+            return np.ones_like(residual)
+        ratio = residual / cut[:, None]
+        return np.where(np.abs(ratio) < 1.0, (1.0 - ratio**2) ** 2, 0.0)
+
+    def run(
+        self, rotations: FloatArray, translations: FloatArray, opts: SurfaceOptions, probes: FloatArray
+    ) -> tuple[FloatArray, FloatArray, int, NDArray[np.bool_]]:
+        rotations, translations = rotations.copy(), translations.copy()
+        converged = np.zeros(rotations.shape[0], dtype=bool)
+        radius = float(np.linalg.norm(probes - self.centre, axis=1).max())
+        iterations = 0
+        merge_at = 3
+        for iteration in range(1, opts.max_iterations + 1):
+            iterations = iteration
+            active = np.flatnonzero(~converged)
+            if active.size == 0:
+                iterations -= 1
+                break
+            terms = self._surface_terms(rotations[active], translations[active])
+            weights = self._weights(terms["residual"], terms["cut"]) * self.w_s
+            jac = terms["jacobian"]
+            hessian = np.einsum("kn,kna,knb->kab", weights, jac, jac)
+            gradient = np.einsum("kn,kna,kn->ka", weights, jac, terms["residual"])
+            landmarks = self._landmark_terms(rotations[active], translations[active])
+            if landmarks is not None:
+                error, ljac = landmarks
+                hessian += self.w_l * np.einsum("klia,klib->kab", ljac, ljac)
+                gradient += self.w_l * np.einsum("klia,kli->ka", ljac, error)
+            damping = 1e-12 * np.trace(hessian, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+            step = -np.linalg.solve(hessian + damping, gradient[..., None])[..., 0]
+            step_rotation = rotation_from_vector(step[:, :3])
+            rotations[active] = step_rotation @ rotations[active]
+            translations[active] = (
+                np.einsum("kij,kj->ki", step_rotation, translations[active] - self.centre)
+                + self.centre
+                + step[:, 3:]
+            )
+            moved = np.linalg.norm(step[:, :3], axis=1) * radius + np.linalg.norm(step[:, 3:], axis=1)
+            converged[active] = moved < opts.tolerance_mm
+            if iteration == merge_at and rotations.shape[0] > 1:
+                keep = _distinct(rotations, translations, probes, opts.ambiguity_mm / 4.0)
+                rotations, translations, converged = rotations[keep], translations[keep], converged[keep]
+        return rotations, translations, iterations, converged
+
+    def evaluate(self, rotations: FloatArray, translations: FloatArray) -> dict[str, Any]:
+        """Objective of each pose, with one common kernel cut-off (from the first start) for comparison."""
+        terms = self._surface_terms(rotations, translations)
+        common_cut = float(terms["cut"][0]) if self.robust else np.inf
+        residual = terms["residual"]
+        if self.robust:
+            ratio = np.minimum((residual / common_cut) ** 2, 1.0)
+            surface_cost = (common_cut**2 / 3.0) * (1.0 - (1.0 - ratio) ** 3)  # 2ρ_Tukey
+        else:
+            surface_cost = residual**2
+        objective = self.w_s * surface_cost.sum(axis=1)
+        landmarks = self._landmark_terms(rotations, translations)
+        if landmarks is not None:
+            objective = objective + self.w_l * (landmarks[0] ** 2).sum(axis=(1, 2))
+        terms["objective"] = objective
+        return terms
+
+    def information(self, jacobian: FloatArray, inliers: NDArray[np.bool_]) -> FloatArray:
+        """JᵀWJ at the solution: inlier surface points at σ_s, landmarks at σ_l."""
+        used = jacobian[inliers]
+        information = self.w_s * used.T @ used
+        if self.measured.shape[0]:
+            mapped = self.planned  # at the solution the landmarks sit (within noise) on their planned points
+            ljac = np.empty((mapped.shape[0], 3, 6))
+            ljac[..., :3] = -skew(mapped - self.centre)
+            ljac[..., 3:] = np.eye(3)
+            information = information + self.w_l * np.einsum("lia,lib->ab", ljac, ljac)
+        return np.asarray(information, dtype=np.float64)
+
+
+def _options(options: dict[str, Any], max_iterations: int | None) -> SurfaceOptions:
+    known = set(SurfaceOptions.__dataclass_fields__)
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise RegistrationInputError(f"unknown surface registration option(s): {', '.join(unknown)}")
+    if max_iterations is not None:
+        options = {**options, "max_iterations": max_iterations}
+    opts = SurfaceOptions(**options)
+    if int(opts.max_iterations) < 1:
+        raise RegistrationInputError(f"max_iterations must be at least 1, got {opts.max_iterations}")
+    if opts.tolerance_mm <= 0:
+        raise RegistrationInputError(f"tolerance_mm must be positive, got {opts.tolerance_mm}")
+    return opts
+
+
+def _starts(
+    start: FloatArray, pivot: FloatArray, angles_deg: tuple[float, ...]
+) -> tuple[FloatArray, FloatArray]:
+    """The initial pose, then rotations of it by ± each angle about x, y, z through ``pivot`` (model space)."""
+    vectors = [np.zeros(3)]
+    for angle in angles_deg:
+        for axis in np.eye(3):
+            vectors.extend([np.radians(angle) * axis, -np.radians(angle) * axis])
+    turns = rotation_from_vector(np.array(vectors))
+    rotations = turns @ start[:3, :3]
+    translations = np.einsum("kij,j->ki", turns, start[:3, 3] - pivot) + pivot
+    return rotations, translations
+
+
+def _probe_points(model: PreparedModel, planned: FloatArray) -> FloatArray:
+    """Points (model space) used to compare poses: the model's bounding-box corners and the landmarks."""
+    low, high = model.vertices.min(axis=0), model.vertices.max(axis=0)
+    corners = np.array(
+        [[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
+    )
+    return np.vstack([corners, planned]) if planned.shape[0] else corners
+
+
+def _unmap(matrix: FloatArray, points: FloatArray) -> FloatArray:
+    rotation, translation = matrix[:3, :3], matrix[:3, 3]
+    return np.asarray((points - translation) @ rotation, dtype=np.float64)
+
+
+def _distinct(
+    rotations: FloatArray, translations: FloatArray, probes: FloatArray, tolerance: float
+) -> list[int]:
+    """Indices of poses that differ from every earlier kept pose by more than ``tolerance`` mm at the probes."""
+    mapped = np.einsum("kij,pj->kpi", rotations, probes) + translations[:, None, :]
+    keep: list[int] = []
+    for k in range(mapped.shape[0]):
+        if all(np.linalg.norm(mapped[k] - mapped[j], axis=1).max() > tolerance for j in keep):
+            keep.append(k)
+    return keep
+
+
+def _scaled_condition(information: FloatArray, diameter_mm: float) -> float:
+    """Condition number with rotations expressed as mm at the model's radius (unit-independent)."""
+    scale = np.concatenate([np.full(3, 2.0 / max(diameter_mm, 1e-9)), np.ones(3)])
+    scaled = information / np.outer(scale, scale)
+    values = np.linalg.eigvalsh(scaled)
+    return float(values[-1] / values[0]) if values[0] > 0 else float("inf")
+
+
+def _gate(
+    opts: SurfaceOptions,
+    warnings: list[str],
+    *,
+    surface_count: int,
+    outliers: tuple[int, ...],
+    inlier_distances: FloatArray,
+    sigma_s: float,
+    landmark_residuals: FloatArray,
+    landmark_error: float,
+    expected_centre: float,
+    expected_max: float,
+    ambiguous: bool,
+    condition: float,
+    converged: bool,
+    iterations: int,
+) -> str:
+    """Apply the quality gates; append a warning for each finding; return "ok" or "failed"."""
+    failed = ambiguous
+    if outliers:
+        shown = ", ".join(str(i + 1) for i in outliers[:10])
+        warnings.append(f"{len(outliers)} surface point(s) rejected as outliers: {shown} (1-based)")
+    if len(outliers) > opts.max_outlier_fraction * surface_count:
+        failed = True
+        warnings.append(
+            f"too many outliers: {len(outliers)} of {surface_count} surface points "
+            f"(at most {opts.max_outlier_fraction:.0%} allowed)"
+        )
+    if inlier_distances.size < 3:
+        failed = True
+        warnings.append(f"only {inlier_distances.size} surface point(s) fit the model")
+    elif (rms := float(np.sqrt(np.mean(inlier_distances**2)))) > opts.residual_rms_factor * sigma_s:
+        failed = True
+        warnings.append(
+            f"surface residuals inconsistent with the tracker noise: inlier RMS {rms:.2f} mm exceeds "
+            f"{opts.residual_rms_factor * sigma_s:.2f} mm"
+        )
+    if landmark_residuals.size:
+        worst = int(np.argmax(landmark_residuals))
+        value = float(landmark_residuals[worst])
+        if value > opts.landmark_fail_factor * landmark_error:
+            failed = True
+            warnings.append(
+                f"landmark {worst + 1} is {value:.2f} mm from its planned point after the fit, beyond "
+                f"{opts.landmark_fail_factor:g}x the {landmark_error:g} mm landmark error: wrong landmark or wrong fit"
+            )
+        elif value > opts.landmark_warn_factor * landmark_error:
+            warnings.append(
+                f"landmark {worst + 1} residual {value:.2f} mm is large for a {landmark_error:g} mm error"
+            )
+    if expected_centre > opts.max_expected_tre_mm:
+        failed = True
+        warnings.append(
+            f"expected TRE {expected_centre:.2f} mm at the model centre exceeds {opts.max_expected_tre_mm:g} mm"
+        )
+    elif expected_max > opts.warn_expected_tre_mm:
+        warnings.append(
+            f"expected TRE up to {expected_max:.2f} mm on parts of the model (above {opts.warn_expected_tre_mm:g} mm)"
+        )
+    if condition > opts.max_condition:
+        failed = True
+        warnings.append(f"the points leave the pose nearly undetermined (condition number {condition:.2g})")
+    if not converged:
+        warnings.append(f"did not converge in {iterations} iterations")
+    return "failed" if failed else "ok"

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from navdemo import planning
-from navdemo.compose import ComposeProject, LocalNetwork, option_value, with_option
+from navdemo.compose import PROJECT_ROOT, ComposeProject, LocalNetwork, option_value, with_option
 from navdemo.processes import ManagedProcess
 from navdemo.regctl import Regctl, RegctlError
 from navdemo.simcontrol import SimControl
@@ -113,7 +113,7 @@ class Demo:
             self.commands[name],
             log_path=self.options.out / "logs" / f"{name}.log",
             env=env,
-            cwd=self.project.path.parent,
+            cwd=PROJECT_ROOT,
         )
         proc.start()
         self.processes.append(proc)

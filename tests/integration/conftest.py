@@ -208,3 +208,12 @@ def stack(local_compose: LocalCompose, tmp_path: Path) -> Iterator[Stack]:
         yield s
     finally:
         s.stop()
+
+
+FEMUR_PATH = ROOT / "registration_service" / "data" / "ProximalFemur.ply"
+
+
+@pytest.fixture(scope="module")
+def venv_bin_module() -> Path:
+    """The console-script folder (module scope, for module-scoped stacks)."""
+    return Path(sys.executable).parent

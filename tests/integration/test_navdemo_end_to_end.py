@@ -1,0 +1,120 @@
+"""navdemo as a user runs it: exit code, true TRE, the session directory, and no process left behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from .conftest import ROOT, LocalCompose, Stack, load_compose_yaml
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _cmdlines() -> list[list[str]]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                raw = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if raw:
+                out.append(raw.decode(errors="replace").rstrip("\0").split("\0"))
+    return out
+
+
+def _left_behind(commands: dict[str, list[str]]) -> list[str]:
+    running = _cmdlines()
+    return [name for name, argv in commands.items() if any(c[-len(argv[1:]) :] == argv[1:] for c in running)]
+
+
+def test_navdemo_succeeds_and_writes_the_session(venv_bin: Path, tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    start = time.monotonic()
+    result = subprocess.run(
+        [str(venv_bin / "navdemo"), "--seed", "3", "--out", str(out)],
+        capture_output=True, text=True, timeout=110, cwd=tmp_path,
+    )  # fmt: skip
+    elapsed = time.monotonic() - start
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    assert elapsed < 60, elapsed
+    for text in ("mean", "STD", "RMS", "max", "min", "True target error"):
+        assert text in result.stdout
+
+    summary = json.loads((out / "navdemo.json").read_text())
+    assert summary["succeeded"] is True
+    assert summary["true_tre_mm"]["rms"] < 1.0
+    session = Path(summary["session_dir"])
+    assert session.is_relative_to(out)
+    reports = [p for p in session.glob("*.json") if p.name.endswith("report.json")]
+    assert reports, sorted(p.name for p in session.iterdir())
+    report: dict[str, Any] = json.loads(reports[0].read_text())
+    assert report["status"] == "ok"
+    truth = report["ground_truth"]
+    assert len(truth["matrix"]) == 4 and set(truth["tre_mm"]) == {"mean", "rms", "max"}
+    assert truth["tre_mm"] == pytest.approx(summary["true_tre_mm"])
+    names = [p.name for p in session.iterdir()]
+    for suffix in (".csv", ".png", ".mrk.json"):
+        assert any(n.endswith(suffix) for n in names), (suffix, names)
+    assert any(n.endswith((".h5", ".tfm")) for n in names), names
+    assert not _left_behind(summary["commands"])
+
+
+def test_navdemo_stops_every_service_on_sigterm(venv_bin: Path, tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    proc = subprocess.Popen(
+        [str(venv_bin / "navdemo"), "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 60
+    seen = ""
+    while "registration-service ready" not in seen and time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        seen += line
+    assert "registration-service ready" in seen, seen + (proc.stderr.read() if proc.stderr else "")
+    running_before = [c for c in _cmdlines() if str(out) in " ".join(c)]
+    assert running_before, "registration-service should be running with --session-dir under --out"
+    proc.send_signal(signal.SIGTERM)
+    code = proc.wait(timeout=20)
+    assert code == 130
+    time.sleep(0.2)
+    assert not [c for c in _cmdlines() if str(out) in " ".join(c)]
+
+
+def test_a_wrong_option_in_the_compose_file_fails_the_stack(venv_bin: Path, tmp_path: Path) -> None:
+    """A compose command with an option the program does not know exits 2 and is caught."""
+    compose = load_compose_yaml()
+    compose["services"]["tracker-server"]["command"] = [
+        *compose["services"]["tracker-server"]["command"],
+        "--no-such-option",
+    ]
+    local = LocalCompose(compose, venv_bin, tmp_path / "volumes")
+    (tmp_path / "logs").mkdir()
+    stack = Stack(local, tmp_path / "logs")
+    try:
+        stack.start("tracker-server")
+        with pytest.raises(AssertionError, match="exited with code 2"):
+            stack.wait_healthy("tracker-server", timeout_s=20)
+    finally:
+        stack.stop()
+    # navdemo with the same file reports it and exits 3
+    broken = tmp_path / "docker-compose.yml"
+    broken.write_text(yaml.safe_dump(compose))
+    result = subprocess.run(
+        [str(venv_bin / "navdemo"), "--compose-file", str(broken), "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )  # fmt: skip
+    assert result.returncode == 3, result.stdout + result.stderr
+    assert "tracker-server exited with code 2" in result.stderr
+    assert os.path.isdir(tmp_path / "o" / "logs")

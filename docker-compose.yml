@@ -83,7 +83,7 @@ services:
       - --config
       - configs/vicra.yaml
       - --device
-      - serial:///dev/ttyUSB0
+      - serial:///dev/ttyUSB0?baud=115200
       - --host
       - 0.0.0.0
       - --port

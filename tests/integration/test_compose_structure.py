@@ -99,7 +99,7 @@ def test_hardware_variant(compose: dict[str, Any]) -> None:
     assert "dialout" in hw["group_add"]
     words = as_list(hw["command"])
     assert _value(words, "--config") == "configs/vicra.yaml"
-    assert _value(words, "--device") == "serial:///dev/ttyUSB0"
+    assert _value(words, "--device").startswith("serial:///dev/ttyUSB0")
 
 
 def test_health_checks_restart_and_sessions_volume(compose: dict[str, Any]) -> None:

@@ -164,17 +164,18 @@ class TransformRepository:
         if path is None:
             return Pose.invalid(ToolStatus.PATH_NOT_FOUND)
         matrix = np.eye(4)
-        status = ToolStatus.UNKNOWN if len(path) > 1 else ToolStatus.OK
+        worst: ToolStatus | None = None  # the highest non-OK status of the parts (UNKNOWN counts as invalid)
         frame = 0
         timestamp = 0.0
         for a, b in zip(path, path[1:], strict=False):
             edge_matrix, pose = self._edge(a, b)
             matrix = edge_matrix @ matrix
-            status = max(status, pose.status)
+            if pose.status is not ToolStatus.OK and (worst is None or pose.status > worst):
+                worst = pose.status
             frame = max(frame, pose.frame)
             timestamp = max(timestamp, pose.timestamp)
-        if status is not ToolStatus.OK:
-            return Pose.invalid(ToolStatus(status), frame, timestamp)
+        if worst is not None:
+            return Pose.invalid(worst, frame, timestamp)
         return Pose(matrix, ToolStatus.OK, frame, timestamp)
 
     def get_many(self, names: Iterable[str]) -> dict[str, Pose]:

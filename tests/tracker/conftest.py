@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -64,6 +65,8 @@ class ScriptedNdiPeer:
         self._frame = 100
         self._tx = tx
         self.is_open = False
+        #: Handles reported MISSING (hidden from the camera).
+        self.hidden: set[int] = {2}
 
     @property
     def is_serial(self) -> bool:
@@ -89,6 +92,8 @@ class ScriptedNdiPeer:
         self._pending.clear()
 
     def read(self, max_bytes: int, timeout_s: float) -> bytes:
+        if not self._pending:
+            time.sleep(min(timeout_s, 0.005))
         out = bytes(self._pending[:max_bytes])
         del self._pending[:max_bytes]
         return out
@@ -125,12 +130,20 @@ class ScriptedNdiPeer:
             return frame_reply("OKAY")
         if name in ("BX", "TX"):
             self._frame += 1
-            tools = [
-                ToolTransform(
-                    1, HandleStatus.VALID, (1.0, 0.0, 0.0, 0.0), (10.0, 20.0, -900.0), 0.1, 0x31, self._frame
-                ),
-                ToolTransform(2, HandleStatus.MISSING, port_status=0x31, frame=self._frame),
-            ][:handles]
+            tools = []
+            for handle in range(1, handles + 1):
+                if handle in self.hidden:
+                    tools.append(
+                        ToolTransform(handle, HandleStatus.MISSING, port_status=0x31, frame=self._frame)
+                    )
+                else:
+                    position = (10.0 * handle, 20.0, -900.0)
+                    quaternion = (1.0, 0.0, 0.0, 0.0)
+                    tools.append(
+                        ToolTransform(
+                            handle, HandleStatus.VALID, quaternion, position, 0.1, 0x31, self._frame
+                        )
+                    )
             reply = TrackingReply(tuple(tools), 0)
             return encode_tx(reply) if name == "TX" else encode_bx(reply)
         return frame_reply("OKAY")

@@ -1,0 +1,214 @@
+"""From tracker frames to OpenIGTLink messages, and the PLUS-style commands (openigtlink-plus.md §2, §3).
+
+Pure logic, no sockets: :class:`TransformPublisher` keeps the transform repository up to date and turns each
+:class:`~tracker_server.session.TrackerFrame` into one TRANSFORM per configured name (header v2 with
+``TransformStatus``/``TransformValid``; the server sends v1 to clients that have not spoken v2).
+:class:`CommandHandler` answers RequestChannelIds, RequestDeviceIds, GetTransform, UpdateTransform,
+SaveConfig, Version and GetStatus.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError, version
+
+import numpy as np
+
+from protocols.igtl.codec import Message, TransformBody
+from protocols.igtl.commands import CommandRequest, CommandResult
+from tracker_server.config import ConfigError, TrackerConfig, parse_matrix, split_transform_name
+from tracker_server.repository import Pose, ToolStatus, TransformRepository
+from tracker_server.session import TrackerFrame
+
+logger = logging.getLogger(__name__)
+
+CHANNEL_ID = "TrackerStream"
+DEVICE_ID = "TrackerDevice"
+DEVICE_TYPES = ("NDITracker", "PolarisTracker")
+
+
+def package_version() -> str:
+    try:
+        return version("navreg")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def _matrix_text(matrix: np.ndarray) -> str:
+    """16 numbers, row-major, as PLUS writes them."""
+    return " ".join(f"{v:.6g}" for v in np.asarray(matrix).reshape(-1))
+
+
+class TransformPublisher:
+    """Repository + naming: one TRANSFORM message per configured name per new frame."""
+
+    def __init__(self, config: TrackerConfig) -> None:
+        self.config = config
+        self.repository = TransformRepository()
+        self.definition_info: dict[str, tuple[float, str]] = {}
+        for definition in config.coordinate_definitions:
+            self.repository.set_transform(definition.name, Pose(definition.matrix), persistent=True)
+            self.definition_info[definition.name] = (definition.error, definition.date)
+        self.tool_names = {tool.id: config.tool_transform_name(tool.id) for tool in config.tools}
+        for name in self.tool_names.values():
+            self.repository.set_transform(name, Pose.invalid(ToolStatus.UNKNOWN))
+        self.names = config.server.transform_names
+        self.send_invalid = not config.server.send_valid_transforms_only
+        self.last_frame: TrackerFrame | None = None
+        # Identity body shared by every invalid transform.
+        self._identity = TransformBody(np.eye(4))
+
+    def update(self, frame: TrackerFrame) -> list[Message]:
+        """Load ``frame`` into the repository and return the messages to broadcast (header v2)."""
+        self.last_frame = frame
+        for sample in frame.tools:
+            name = self.tool_names[sample.tool_id]
+            if sample.status is ToolStatus.OK and sample.matrix is not None:
+                pose = Pose(sample.matrix, ToolStatus.OK, sample.frame, frame.acquired_utc)
+            else:
+                pose = Pose.invalid(sample.status, sample.frame, frame.acquired_utc)
+            self.repository.set_transform(name, pose)
+        return self.messages(frame.acquired_utc)
+
+    def messages(self, timestamp: float) -> list[Message]:
+        out = []
+        for name in self.names:
+            pose = self.repository.get(name)
+            if pose.valid:
+                body = TransformBody(pose.matrix)
+            elif self.send_invalid:
+                body = self._identity
+            else:
+                continue
+            metadata = {"TransformStatus": pose.status.name, "TransformValid": "1" if pose.valid else "0"}
+            out.append(Message("TRANSFORM", name, body, timestamp, metadata, header_version=2))
+        return out
+
+
+class CommandHandler:
+    """The PlusServer commands this server implements (§3.4)."""
+
+    def __init__(self, publisher: TransformPublisher, status: Callable[[], dict[str, object]]) -> None:
+        self._publisher = publisher
+        self._status = status
+        self._handlers: dict[str, Callable[[CommandRequest], CommandResult]] = {
+            "RequestChannelIds": self._request_channel_ids,
+            "RequestDeviceIds": self._request_device_ids,
+            "GetTransform": self._get_transform,
+            "UpdateTransform": self._update_transform,
+            "SaveConfig": self._save_config,
+            "Version": self._version,
+            "GetStatus": self._get_status,
+        }
+
+    @property
+    def names(self) -> list[str]:
+        return list(self._handlers)
+
+    def __call__(self, request: CommandRequest) -> CommandResult:
+        handler = self._handlers.get(request.name)
+        if handler is None:
+            return CommandResult(False, message="", error="Unknown command type requested.")
+        try:
+            return handler(request)
+        except (ValueError, ConfigError) as exc:
+            return CommandResult(False, message=f"{request.name} failed: {exc}", error=str(exc))
+
+    def _request_channel_ids(self, request: CommandRequest) -> CommandResult:
+        return CommandResult(True, CHANNEL_ID, metadata={CHANNEL_ID: CHANNEL_ID})
+
+    def _request_device_ids(self, request: CommandRequest) -> CommandResult:
+        wanted = request.attributes.get("DeviceType")
+        if wanted and wanted not in DEVICE_TYPES:
+            return CommandResult(True, "", metadata={})
+        return CommandResult(True, DEVICE_ID, metadata={DEVICE_ID: DEVICE_ID})
+
+    def _get_transform(self, request: CommandRequest) -> CommandResult:
+        name = request.attributes.get("TransformName", "")
+        if split_transform_name(name) is None:
+            return CommandResult(
+                False, f"GetTransform: bad TransformName {name!r}", error="TransformName must read FromToTo"
+            )
+        pose = self._publisher.repository.get(name)
+        if pose.status is ToolStatus.PATH_NOT_FOUND:
+            return CommandResult(False, f"Transform {name} not found", error=f"No transform path for {name}")
+        persistent = "TRUE" if self._publisher.repository.is_persistent(name) else "FALSE"
+        error, date = self._publisher.definition_info.get(name, (0.0, ""))
+        value = _matrix_text(pose.matrix)
+        message = (
+            f'<name="{name}" value="{value}" persistent="{persistent}" date="{date}" error="{error:g}"/>'
+        )
+        return CommandResult(
+            True,
+            message,
+            metadata={
+                name: value,
+                "persistent": persistent,
+                "date": date,
+                "error": f"{error:g}",
+                "TransformStatus": pose.status.name,
+            },
+        )
+
+    def _update_transform(self, request: CommandRequest) -> CommandResult:
+        name = request.attributes.get("TransformName", "")
+        parts = split_transform_name(name)
+        if parts is None:
+            raise ValueError(f"TransformName {name!r} must read <From>To<To>")
+        if (
+            name in self._publisher.tool_names.values()
+            or f"{parts[1]}To{parts[0]}" in self._publisher.tool_names.values()
+        ):
+            raise ValueError(f"{name} is measured by the tracker and cannot be set")
+        text = request.attributes.get("TransformValue")
+        if text is None:
+            raise ValueError("TransformValue (16 numbers, row-major) is required")
+        try:
+            numbers = [float(v) for v in text.replace(",", " ").split()]
+        except ValueError:
+            raise ValueError("TransformValue must be 16 numbers") from None
+        matrix = parse_matrix(numbers, "TransformValue")
+        error_text = request.attributes.get("TransformError", "0")
+        try:
+            error = float(error_text)
+        except ValueError:
+            raise ValueError(f"TransformError {error_text!r} is not a number") from None
+        if not error >= 0:
+            raise ValueError("TransformError must be >= 0")
+        persistent = request.attributes.get("TransformPersistent", "TRUE").upper() in ("TRUE", "1")
+        date = request.attributes.get("TransformDate", time.strftime("%m%d%y_%H%M%S"))
+        repository = self._publisher.repository
+        inverse = f"{parts[1]}To{parts[0]}"
+        if inverse in repository.names():
+            repository.set_transform(inverse, Pose(np.linalg.inv(matrix)), persistent=persistent)
+        else:
+            repository.set_transform(name, Pose(matrix), persistent=persistent)
+        self._publisher.definition_info[name] = (error, date)
+        logger.info("UpdateTransform %s", name)
+        return CommandResult(True, f"Set {name} to {_matrix_text(matrix)} completed successfully")
+
+    def _save_config(self, request: CommandRequest) -> CommandResult:
+        return CommandResult(
+            False,
+            "SaveConfig is not supported: edit the configuration file",
+            error="SaveConfig is not supported by tracker-server",
+        )
+
+    def _version(self, request: CommandRequest) -> CommandResult:
+        ver = package_version()
+        return CommandResult(
+            True,
+            f"tracker-server {ver}",
+            metadata={"PlusVersion": f"navreg-{ver}", "IGTLProtocolVersion": "3", "IGTLHeaderVersion": "2"},
+        )
+
+    def _get_status(self, request: CommandRequest) -> CommandResult:
+        status = self._status()
+        metadata = {k: str(v) for k, v in status.items() if not isinstance(v, dict)}
+        tools = status.get("tools")
+        if isinstance(tools, dict):
+            metadata.update({f"{k}Status": str(v) for k, v in tools.items()})
+        return CommandResult(True, json.dumps(status, sort_keys=True), metadata=metadata)

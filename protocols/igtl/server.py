@@ -1,0 +1,466 @@
+"""Asyncio OpenIGTLink server behaving like PlusServer towards its clients (openigtlink-plus.md §2.1, §2.5).
+
+One :class:`asyncio.Protocol` per client, so the send path is a plain ``transport.write`` of bytes encoded
+once per header version: no task or queue per message. Each client has
+
+* a reliable FIFO (command replies, initial state) that is never dropped, and
+* a stream slot per ``(type, device)`` that keeps only the newest message while the socket is congested.
+
+A single housekeeping task per server sends keep-alives, drops clients whose socket made no progress for
+``send_timeout``, clients that sent nothing for ``idle_timeout`` and clients stuck in an incomplete message
+(slow-loris). Incoming messages of one client are handled in order by one worker task per client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import logging
+import socket
+from collections import OrderedDict, deque
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from protocols.igtl.codec import (
+    DEFAULT_MAX_BODY_SIZE,
+    IgtlError,
+    Message,
+    MessageDecoder,
+    encode_message,
+    status_message,
+    with_header_version,
+)
+from protocols.igtl.commands import (
+    CommandParseError,
+    CommandRequest,
+    CommandResult,
+    DuplicateFilter,
+    build_reply,
+    is_command_message,
+    parse_command_request,
+)
+
+logger = logging.getLogger(__name__)
+
+MessageCallback = Callable[["ClientConnection", Message], "Awaitable[None] | None"]
+ConnectCallback = Callable[["ClientConnection"], "Awaitable[None] | None"]
+CommandHandler = Callable[[CommandRequest, "ClientConnection"], Awaitable[CommandResult]]
+
+#: A partial message must progress at least this fast once its header is complete (bytes/s).
+MIN_BODY_RATE = 1_000_000
+_WORK_QUEUE_HIGH = 256
+_WORK_QUEUE_LOW = 64
+_KEEPALIVE_BYTES = encode_message(status_message())
+
+
+async def _call(callback: Callable[..., Any], *args: Any) -> None:
+    result = callback(*args)
+    if inspect.isawaitable(result):
+        await result
+
+
+class ClientConnection(asyncio.Protocol):
+    """One connected client. Created by :class:`IgtlServer`; use :meth:`send` and :meth:`send_stream`."""
+
+    def __init__(self, server: IgtlServer) -> None:
+        self._server = server
+        self._loop = asyncio.get_running_loop()
+        self.peer = "?"
+        #: 1 until the client sends any v2 message, then 2 (§1.5).
+        self.header_version = server.min_header_version
+        self.closed = False
+        self.messages_received = 0
+        self.stream_dropped = 0
+        self._transport: asyncio.Transport | None = None
+        self._decoder = MessageDecoder(server.max_body_size)
+        self._reliable: deque[bytes] = deque()
+        self._stream: OrderedDict[tuple[str, str], bytes] = OrderedDict()
+        self._paused = False
+        self._progress_time = 0.0
+        self._progress_size = 0
+        now = self._loop.time()
+        self._last_send = now
+        self._last_receive = now
+        self._partial_since: float | None = None
+        self._work: asyncio.Queue[tuple[str, Message]] = asyncio.Queue()
+        self._reading_paused = False
+        self._worker: asyncio.Task[None] | None = None
+        self._duplicates = DuplicateFilter()
+
+    def __repr__(self) -> str:
+        return f"<ClientConnection {self.peer} v{self.header_version}{' closed' if self.closed else ''}>"
+
+    # ---------------------------------------------------------------- sending
+
+    def send(self, msg: Message) -> None:
+        """Queue ``msg`` reliably (never dropped while connected), at this client's header version."""
+        self.send_bytes(encode_message(with_header_version(msg, self.header_version)))
+
+    def send_bytes(self, data: bytes) -> None:
+        """Queue already-encoded bytes on the reliable path."""
+        if self.closed:
+            return
+        if self._paused or self._reliable or self._stream:
+            self._reliable.append(data)
+        else:
+            self._write(data)
+
+    def send_stream(self, msg: Message) -> None:
+        """Send stream data; while the socket is congested only the newest per (type, device) is kept."""
+        self.send_stream_bytes(
+            (msg.type, msg.device_name), encode_message(with_header_version(msg, self.header_version))
+        )
+
+    def send_stream_bytes(self, key: tuple[str, str], data: bytes) -> None:
+        if self.closed:
+            return
+        if not (self._paused or self._reliable or self._stream):
+            self._write(data)
+            return
+        stream = self._stream
+        if stream.pop(key, None) is not None:
+            self.stream_dropped += 1
+        stream[key] = data
+        if len(stream) > self._server.queue_size:
+            stream.popitem(last=False)
+            self.stream_dropped += 1
+
+    def _write(self, data: bytes) -> None:
+        assert self._transport is not None
+        self._transport.write(data)
+        self._last_send = self._loop.time()
+
+    def _flush(self) -> None:
+        while self._reliable and not self._paused and not self.closed:
+            self._write(self._reliable.popleft())
+        while self._stream and not self._paused and not self.closed:
+            _, data = self._stream.popitem(last=False)
+            self._write(data)
+
+    def close(self, reason: str = "") -> None:
+        """Drop the connection at once (pending data is discarded)."""
+        if self.closed:
+            return
+        if reason:
+            logger.info("dropping client %s: %s", self.peer, reason)
+        self._mark_closed()
+        if self._transport is not None:
+            self._transport.abort()
+
+    def _mark_closed(self) -> None:
+        self.closed = True
+        self._reliable.clear()
+        self._stream.clear()
+        self._server._remove(self)
+        if self._worker is not None and not self._worker.done():
+            self._worker.cancel()
+
+    # ---------------------------------------------------------------- asyncio.Protocol
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self._transport = transport
+        peername = transport.get_extra_info("peername")
+        self.peer = f"{peername[0]}:{peername[1]}" if isinstance(peername, tuple) else str(peername)
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            _tune_socket(sock, self._server.tcp_user_timeout)
+        self._server._add(self)
+        self._worker = self._loop.create_task(self._run_worker(), name=f"igtl-client-{self.peer}")
+        logger.info("client connected: %s", self.peer)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.closed:
+            logger.info("client disconnected: %s%s", self.peer, f" ({exc})" if exc else "")
+            self._mark_closed()
+
+    def pause_writing(self) -> None:
+        self._paused = True
+        self._progress_time = self._loop.time()
+        assert self._transport is not None
+        self._progress_size = self._transport.get_write_buffer_size()
+
+    def resume_writing(self) -> None:
+        self._paused = False
+        self._flush()
+
+    def data_received(self, data: bytes) -> None:
+        now = self._loop.time()
+        self._last_receive = now
+        decoder = self._decoder
+        before = decoder.messages_decoded + decoder.crc_errors + decoder.body_errors
+        try:
+            messages = decoder.feed(data)
+        except IgtlError as exc:
+            self.close(f"bad stream: {exc}")
+            return
+        for message in messages:
+            self._handle(message)
+        if decoder.error is not None:
+            self.close(f"bad stream: {decoder.error}")
+            return
+        if decoder.crc_errors or decoder.body_errors:
+            logger.log(
+                5,
+                "client %s: %d CRC errors, %d malformed",
+                self.peer,
+                decoder.crc_errors,
+                decoder.body_errors,
+            )
+        if decoder.pending_bytes == 0:
+            self._partial_since = None
+        elif (
+            self._partial_since is None
+            or decoder.messages_decoded + decoder.crc_errors + decoder.body_errors != before
+        ):
+            self._partial_since = now
+
+    def eof_received(self) -> bool | None:
+        return None  # close our side too
+
+    # ---------------------------------------------------------------- incoming messages
+
+    def _handle(self, msg: Message) -> None:
+        self.messages_received += 1
+        if msg.header_version > self.header_version:
+            self.header_version = min(2, msg.header_version)
+            logger.debug("client %s now at header version %d", self.peer, self.header_version)
+        if msg.type == "STATUS":
+            return  # keep-alive (§2.1)
+        if msg.type == "GET_STATUS":
+            self.send(status_message())
+            return
+        server = self._server
+        if server.command_handler is not None and is_command_message(msg):
+            self._enqueue("command", msg)
+        elif server.on_message is not None:
+            self._enqueue("message", msg)
+
+    def _enqueue(self, kind: str, msg: Message) -> None:
+        self._work.put_nowait((kind, msg))
+        if (
+            self._work.qsize() >= _WORK_QUEUE_HIGH
+            and not self._reading_paused
+            and self._transport is not None
+        ):
+            self._reading_paused = True
+            self._transport.pause_reading()
+
+    async def _run_worker(self) -> None:
+        server = self._server
+        if server.on_connect is not None:
+            try:
+                await _call(server.on_connect, self)
+            except Exception:
+                logger.exception("on_connect failed for client %s", self.peer)
+        while not self.closed:
+            kind, msg = await self._work.get()
+            if self._reading_paused and self._work.qsize() <= _WORK_QUEUE_LOW and self._transport is not None:
+                self._reading_paused = False
+                self._transport.resume_reading()
+            try:
+                if kind == "command":
+                    await self._execute_command(msg)
+                elif server.on_message is not None:
+                    await _call(server.on_message, self, msg)
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                logger.exception("handling %s %r from %s failed", msg.type, msg.device_name, self.peer)
+
+    async def _execute_command(self, msg: Message) -> None:
+        handler = self._server.command_handler
+        assert handler is not None
+        try:
+            request = parse_command_request(msg, self.header_version)
+        except CommandParseError as exc:
+            if exc.key is not None and self._duplicates.seen(*exc.key):
+                return
+            logger.warning("malformed command from %s: %s", self.peer, exc)
+            self.send(exc.reply)
+            return
+        if self._duplicates.seen(request.legacy, request.command_id):
+            logger.info("ignoring repeated command id %d from %s", request.command_id, self.peer)
+            return
+        try:
+            result = await handler(request, self)
+            if not isinstance(result, CommandResult):
+                raise TypeError(f"command handler returned {type(result).__name__}, not CommandResult")
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            logger.exception("command %s from %s failed", request.name, self.peer)
+            result = CommandResult(
+                False, "Command failed. See error message.", f"{type(exc).__name__}: {exc}"
+            )
+        try:
+            reply = build_reply(request, result, self.header_version)
+            data = encode_message(reply)
+        except IgtlError as exc:
+            logger.error("reply to %s cannot be encoded: %s", request.name, exc)
+            failure = CommandResult(False, "Command reply could not be encoded.", str(exc))
+            data = encode_message(build_reply(request, failure, self.header_version))
+        self.send_bytes(data)
+
+    # ---------------------------------------------------------------- housekeeping
+
+    def _check(self, now: float) -> None:
+        server = self._server
+        assert self._transport is not None
+        if self._paused:
+            size = self._transport.get_write_buffer_size()
+            if size < self._progress_size:
+                self._progress_size = size
+                self._progress_time = now
+            elif now - self._progress_time > server.send_timeout:
+                self.close(f"send timed out after {server.send_timeout:.2f} s ({size} bytes unsent)")
+                return
+        elif now - self._last_send >= server.keepalive_interval and not self._reliable and not self._stream:
+            self._write(_KEEPALIVE_BYTES)
+        if server.idle_timeout is not None and now - self._last_receive > server.idle_timeout:
+            self.close(f"nothing received for {server.idle_timeout:.2f} s")
+            return
+        if self._partial_since is not None:
+            allowed = server.header_timeout + (self._decoder.pending_body_size or 0) / MIN_BODY_RATE
+            if now - self._partial_since > allowed:
+                self.close(f"incomplete message for {now - self._partial_since:.2f} s")
+
+
+def _tune_socket(sock: socket.socket, user_timeout: float | None) -> None:
+    try:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+        if user_timeout and hasattr(socket, "TCP_USER_TIMEOUT"):
+            # Unacknowledged data older than this closes the connection: detects vanished peers.
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT, int(user_timeout * 1000))
+    except OSError as exc:  # pragma: no cover - platform dependent
+        logger.debug("socket option not set: %s", exc)
+
+
+class IgtlServer:
+    """An OpenIGTLink server for any number of clients (PlusServer semantics, §2.1, §2.5, §3)."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 18944,
+        *,
+        on_message: MessageCallback | None = None,
+        on_connect: ConnectCallback | None = None,
+        command_handler: CommandHandler | None = None,
+        send_timeout: float = 0.5,
+        keepalive_interval: float = 0.25,
+        idle_timeout: float | None = None,
+        header_timeout: float = 5.0,
+        max_body_size: int = DEFAULT_MAX_BODY_SIZE,
+        queue_size: int = 64,
+        min_header_version: int = 1,
+        tcp_user_timeout: float | None = 5.0,
+    ) -> None:
+        if min_header_version not in (1, 2):
+            raise ValueError(f"min_header_version must be 1 or 2, got {min_header_version}")
+        for name, value in (
+            ("send_timeout", send_timeout),
+            ("keepalive_interval", keepalive_interval),
+            ("header_timeout", header_timeout),
+        ):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
+        if idle_timeout is not None and not idle_timeout > 0:
+            raise ValueError(f"idle_timeout must be > 0 or None, got {idle_timeout}")
+        if queue_size < 1 or max_body_size < 0:
+            raise ValueError("queue_size must be >= 1 and max_body_size >= 0")
+        self.host = host
+        self._requested_port = port
+        self.on_message = on_message
+        self.on_connect = on_connect
+        self.command_handler = command_handler
+        self.send_timeout = send_timeout
+        self.keepalive_interval = keepalive_interval
+        self.idle_timeout = idle_timeout
+        self.header_timeout = header_timeout
+        self.max_body_size = max_body_size
+        self.queue_size = queue_size
+        self.min_header_version = min_header_version
+        self.tcp_user_timeout = tcp_user_timeout
+        self._clients: list[ClientConnection] = []
+        self._server: asyncio.base_events.Server | None = None
+        self._housekeeping: asyncio.Task[None] | None = None
+
+    @property
+    def port(self) -> int:
+        """The bound port (the real one when constructed with port 0)."""
+        if self._server is None or not self._server.sockets:
+            return self._requested_port
+        return int(self._server.sockets[0].getsockname()[1])
+
+    @property
+    def clients(self) -> list[ClientConnection]:
+        return list(self._clients)
+
+    async def start(self) -> None:
+        if self._server is not None:
+            raise RuntimeError("server already started")
+        loop = asyncio.get_running_loop()
+        self._server = await loop.create_server(
+            lambda: ClientConnection(self), self.host, self._requested_port, reuse_address=True
+        )
+        self._housekeeping = loop.create_task(self._run_housekeeping(), name="igtl-server-housekeeping")
+        logger.info("OpenIGTLink server listening on %s:%d", self.host, self.port)
+
+    async def close(self) -> None:
+        if self._server is None:
+            return
+        server, self._server = self._server, None
+        server.close()
+        for client in list(self._clients):
+            client.close()
+        if self._housekeeping is not None:
+            self._housekeeping.cancel()
+            await asyncio.gather(self._housekeeping, return_exceptions=True)
+            self._housekeeping = None
+        await server.wait_closed()
+        logger.info("OpenIGTLink server on %s closed", self.host)
+
+    async def __aenter__(self) -> IgtlServer:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    def broadcast(self, msg: Message) -> None:
+        """Stream ``msg`` to every client at its header version; encoded at most once per version."""
+        clients = self._clients
+        if not clients:
+            return
+        key = (msg.type, msg.device_name)
+        encoded: dict[int, bytes] = {}
+        for client in clients:
+            version = client.header_version
+            data = encoded.get(version)
+            if data is None:
+                data = encoded[version] = encode_message(with_header_version(msg, version))
+            client.send_stream_bytes(key, data)
+
+    def _add(self, client: ClientConnection) -> None:
+        self._clients.append(client)
+
+    def _remove(self, client: ClientConnection) -> None:
+        if client in self._clients:
+            self._clients.remove(client)
+
+    async def _run_housekeeping(self) -> None:
+        loop = asyncio.get_running_loop()
+        tick = max(0.01, min(self.keepalive_interval, self.send_timeout, self.header_timeout) / 5)
+        while True:
+            await asyncio.sleep(tick)
+            now = loop.time()
+            for client in list(self._clients):
+                try:
+                    client._check(now)
+                except Exception:  # pragma: no cover - defensive: never stop housekeeping
+                    logger.exception("housekeeping failed for %s", client.peer)
+
+
+__all__ = ["ClientConnection", "IgtlServer", "MIN_BODY_RATE"]

@@ -31,9 +31,8 @@ collection:
   surface_min_distance_mm: 10  # default spacing for StartSurfaceSampling
 
 registration:
-  fle_mm: 0.35                 # fiducial localisation error assumed for expected TRE
-  tracker_noise_mm: 0.25       # Vicra RMS noise, for ICP weighting / expected TRE
-  max_iterations: 100
-  max_fre_mm: 2.0              # landmark registration above this FRE is reported as failed
+  fle_mm: 1.5                  # landmark localisation error (RMS 3D, mm): FRE gate and expected TRE
+  tracker_noise_mm: 0.25       # Vicra RMS noise (mm): surface-point weighting and expected TRE
+  max_iterations: 100          # surface registration iterations (RegisterSurface MaxIterations overrides)
 
 session_dir: ../sessions

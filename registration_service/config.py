@@ -56,10 +56,9 @@ class CollectionSettings:
 
 @dataclass(frozen=True)
 class RegistrationSettings:
-    fle_mm: float = 0.35
+    fle_mm: float = 1.5  # landmark localisation error (RMS 3D): touching an anatomical landmark
     tracker_noise_mm: float = 0.25
     max_iterations: int = 100
-    max_fre_mm: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -289,7 +288,6 @@ def config_from_mapping(raw: Any, base: Path) -> ServiceConfig:
             max_iterations=_integer(
                 registration, "max_iterations", defaults_r.max_iterations, "registration", 1
             ),
-            max_fre_mm=_number(registration, "max_fre_mm", defaults_r.max_fre_mm, "registration"),
         ),
         session_dir=session_dir,
     )

@@ -35,6 +35,7 @@ class ModelData:
     vertices: np.ndarray  # (N, 3) RAS mm
     triangles: np.ndarray  # (M, 3) int
     source: str
+    prepare_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,7 @@ class SessionState:
     plan_check: dict[str, Any] | None = None
     pivot_result: dict[str, Any] | None = None
     input_warnings: list[str] = field(default_factory=list)
+    failed_attempts: list[dict[str, Any]] = field(default_factory=list)
     points_changed_since_registration: bool = False
     closed: bool = False
     records: int = 0
@@ -101,6 +103,7 @@ class SessionState:
         clone.landmarks = dict(self.landmarks)
         clone.surface = list(self.surface)
         clone.input_warnings = list(self.input_warnings)
+        clone.failed_attempts = list(self.failed_attempts)
         return clone
 
     def apply(self, record: dict[str, Any], folder: Path) -> None:
@@ -129,7 +132,9 @@ class SessionState:
         with np.load(folder / record["file"]) as data:
             vertices = np.array(data["vertices"], dtype=float)
             triangles = np.array(data["triangles"], dtype=np.int64)
-        self.model = ModelData(vertices, triangles, str(record["source"]))
+        self.model = ModelData(
+            vertices, triangles, str(record["source"]), float(record.get("prepare_ms", 0.0))
+        )
         self._invalidate_results()
         self.plan_check = None
 
@@ -181,6 +186,10 @@ class SessionState:
         self.surface_result = dict(record["result"])
         if record["result"].get("status") == "ok":
             self.points_changed_since_registration = False
+
+    def _apply_registration_failed(self, record: dict[str, Any], folder: Path) -> None:
+        """A result that failed its quality gates: reported, never made current."""
+        self.failed_attempts.append({"step": record["step"], "time": record.get("time"), **record["result"]})
 
     def _apply_plan_checked(self, record: dict[str, Any], folder: Path) -> None:
         self.plan_check = dict(record["result"])

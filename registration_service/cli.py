@@ -1,0 +1,136 @@
+"""``registration-service``: the registration workflow server, and ``register`` for offline files.
+
+Exit codes: 0 on a clean stop (SIGINT/SIGTERM), 2 for bad usage or configuration, 1 on other failures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+from registration_service.config import ConfigError, ServiceConfig, load_config, parse_endpoint
+
+logger = logging.getLogger(__name__)
+
+
+def _version() -> str:
+    try:
+        return version("navreg")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="registration-service",
+        description=(
+            "Collects landmarks and surface points with a tracked stylus (from tracker-server), registers them "
+            "onto a bone model and publishes ReferenceToRas to OpenIGTLink clients (3D Slicer, regctl)."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument(
+        "--config", type=Path, help="YAML config (configs/registration.yaml); default: built-in"
+    )
+    parser.add_argument(
+        "--tracker", metavar="HOST:PORT", help="tracker-server to subscribe to (default 127.0.0.1:18944)"
+    )
+    parser.add_argument("--host", help="address to serve OpenIGTLink on (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="port to serve OpenIGTLink on (default 18945)")
+    parser.add_argument("--session-dir", type=Path, help="folder holding one sub-folder per session")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for frames)")
+    sub = parser.add_subparsers(dest="subcommand", metavar="{register}")
+    register = sub.add_parser("register", help="run the registration offline on files and write the report")
+    try:
+        from registration_service.offline import add_register_arguments
+    except ImportError:
+        register.set_defaults(offline_missing=True)
+    else:
+        add_register_arguments(register)
+    return parser
+
+
+def resolve_config(args: argparse.Namespace) -> ServiceConfig:
+    config = load_config(args.config) if args.config is not None else ServiceConfig()
+    tracker = parse_endpoint(args.tracker, "--tracker", 18944) if args.tracker else None
+    if args.port is not None and not 0 <= args.port <= 65535:
+        raise ConfigError("--port", f"{args.port} outside 0..65535")
+    return config.with_overrides(
+        tracker=tracker, server_host=args.host, server_port=args.port, session_dir=args.session_dir
+    )
+
+
+def _setup_logging(verbosity: int) -> None:
+    level = logging.INFO if verbosity == 0 else logging.DEBUG if verbosity == 1 else 5
+    logging.basicConfig(
+        level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
+
+
+async def _serve(config: ServiceConfig) -> int:
+    from registration_service.service import RegistrationService
+
+    service = RegistrationService(config)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        await service.start()
+    except OSError as exc:
+        logger.error("cannot serve on %s:%d: %s", config.server.host, config.server.port, exc)
+        await service.stop()
+        return 1
+    folder = service.workflow.session.folder if service.workflow.session else ""
+    print(
+        f"registration-service listening on {config.server.host}:{service.server.port} "
+        f"session {folder} ({'resumed' if service.workflow.resumed else 'new'})",
+        flush=True,
+    )
+    try:
+        await stop.wait()
+    finally:
+        logger.info("stopping")
+        await service.stop()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose)
+    if args.subcommand == "register":
+        if getattr(args, "offline_missing", False):
+            print(
+                "registration-service register: offline registration is not available in this build",
+                file=sys.stderr,
+            )
+            return 2
+        from registration_service.offline import run_register
+
+        return int(run_register(args))
+    try:
+        config = resolve_config(args)
+    except ConfigError as exc:
+        print(f"registration-service: {exc}", file=sys.stderr)
+        return 2
+    try:
+        config.session_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"registration-service: session dir {config.session_dir}: {exc.strerror}", file=sys.stderr)
+        return 2
+    try:
+        return asyncio.run(_serve(config))
+    except KeyboardInterrupt:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,264 @@
+"""The command table (contract "registration-service"): names, attributes, and dispatch to the workflow.
+
+Names are matched exactly (as PlusServer does, openigtlink-plus §3.2). Attributes are validated
+before anything runs: a missing, malformed or unknown attribute is a FAIL that changes nothing.
+Commands run one at a time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Awaitable, Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from registration_service.workflow import CommandFailed, Outcome, Workflow
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Reply:
+    ok: bool
+    message: str
+    metadata: dict[str, str]
+
+
+Handler = Callable[[Workflow, "Attributes"], Awaitable[Outcome]]
+
+
+class Attributes:
+    """Typed access to a command's XML attributes; raises CommandFailed naming the attribute."""
+
+    def __init__(self, command: str, values: Mapping[str, str]) -> None:
+        self.command = command
+        self.values = {k: v for k, v in values.items() if k != "Name"}
+
+    def text(self, name: str, *, required: bool = True) -> str | None:
+        value = self.values.get(name)
+        if value is None or not value.strip():
+            if required:
+                raise CommandFailed(f"{self.command}: attribute {name} is required")
+            return None
+        return value.strip()
+
+    def integer(self, name: str, *, required: bool = True, minimum: int | None = None) -> int | None:
+        text = self.text(name, required=required)
+        if text is None:
+            return None
+        try:
+            value = int(text)
+        except ValueError:
+            raise CommandFailed(
+                f"{self.command}: attribute {name} must be an integer, got '{text}'"
+            ) from None
+        if minimum is not None and value < minimum:
+            raise CommandFailed(f"{self.command}: attribute {name} must be >= {minimum}, got {value}")
+        return value
+
+    def number(self, name: str, *, required: bool = True) -> float | None:
+        text = self.text(name, required=required)
+        if text is None:
+            return None
+        try:
+            value = float(text)
+        except ValueError:
+            raise CommandFailed(f"{self.command}: attribute {name} must be a number, got '{text}'") from None
+        if not math.isfinite(value):
+            raise CommandFailed(f"{self.command}: attribute {name} must be finite, got '{text}'")
+        return value
+
+    def boolean(self, name: str) -> bool | None:
+        text = self.text(name, required=False)
+        if text is None:
+            return None
+        lowered = text.lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise CommandFailed(f"{self.command}: attribute {name} must be true/false, got '{text}'")
+
+    def only(self, *allowed: str) -> None:
+        unknown = sorted(set(self.values) - set(allowed))
+        if unknown:
+            accepted = ", ".join(allowed) if allowed else "none"
+            raise CommandFailed(
+                f"{self.command}: unknown attribute {', '.join(unknown)} (accepted: {accepted})"
+            )
+
+
+async def _select_tools(w: Workflow, a: Attributes) -> Outcome:
+    a.only("Pointer", "Reference")
+    pointer, reference = a.text("Pointer", required=False), a.text("Reference", required=False)
+    if pointer is None and reference is None:
+        raise CommandFailed("SelectTools: give Pointer and/or Reference")
+    return w.select_tools(pointer, reference)
+
+
+async def _set_model(w: Workflow, a: Attributes) -> Outcome:
+    a.only("File")
+    path = a.text("File")
+    assert path is not None
+    return w.set_model_file(path)
+
+
+async def _set_planned(w: Workflow, a: Attributes) -> Outcome:
+    a.only("File")
+    path = a.text("File")
+    assert path is not None
+    return w.set_planned_file(path)
+
+
+async def _collect_landmark(w: Workflow, a: Attributes) -> Outcome:
+    a.only("Index")
+    index = a.integer("Index", minimum=1)
+    assert index is not None
+    return await w.collect_landmark(index)
+
+
+async def _collect_surface_point(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    return await w.collect_surface_point()
+
+
+async def _start_sampling(w: Workflow, a: Attributes) -> Outcome:
+    a.only("MinDistanceMm")
+    return w.start_surface_sampling(a.number("MinDistanceMm", required=False))
+
+
+async def _stop_sampling(w: Workflow, a: Attributes) -> Outcome:
+    a.only("MinDistanceMm")
+    return w.stop_surface_sampling()
+
+
+def _group(a: Attributes, *extra: str) -> str:
+    group = a.text("Group")
+    assert group is not None
+    canonical = {g.lower(): g for g in ("Landmarks", "Surface", *extra)}
+    if group.lower() not in canonical:
+        raise CommandFailed(
+            f"{a.command}: Group must be one of {', '.join(canonical.values())}, got '{group}'"
+        )
+    return canonical[group.lower()]
+
+
+async def _delete_point(w: Workflow, a: Attributes) -> Outcome:
+    a.only("Group", "Index")
+    group = _group(a)
+    index = a.integer("Index", minimum=1)
+    assert index is not None
+    return w.delete_point(group, index)
+
+
+async def _clear_points(w: Workflow, a: Attributes) -> Outcome:
+    a.only("Group")
+    return w.clear_points(_group(a, "All"))
+
+
+async def _register_landmarks(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    return await w.register_landmarks()
+
+
+# RegisterSurface attribute → SurfaceOptions field (registration_service.algorithms.surface).
+SURFACE_OPTIONS: dict[str, tuple[str, str]] = {
+    "ToleranceMm": ("tolerance_mm", "number"),
+    "Robust": ("robust", "boolean"),
+    "MaxOutlierFraction": ("max_outlier_fraction", "number"),
+    "MaxExpectedTreMm": ("max_expected_tre_mm", "number"),
+    "TrackerNoiseMm": ("tracker_noise_mm", "number"),
+    "LandmarkErrorMm": ("landmark_error_mm", "number"),
+}
+
+
+async def _register_surface(w: Workflow, a: Attributes) -> Outcome:
+    a.only("MaxIterations", *SURFACE_OPTIONS)
+    iterations = a.integer("MaxIterations", required=False, minimum=1)
+    if iterations is not None and iterations > 10000:
+        raise CommandFailed(f"RegisterSurface: MaxIterations must be <= 10000, got {iterations}")
+    options: dict[str, Any] = {}
+    for attribute, (field_name, kind) in SURFACE_OPTIONS.items():
+        value = a.boolean(attribute) if kind == "boolean" else a.number(attribute, required=False)
+        if value is None:
+            continue
+        if kind == "number" and value <= 0:
+            raise CommandFailed(f"RegisterSurface: {attribute} must be > 0, got {value}")
+        options[field_name] = value
+    if "max_outlier_fraction" in options and options["max_outlier_fraction"] >= 1:
+        raise CommandFailed("RegisterSurface: MaxOutlierFraction must be < 1")
+    return await w.register_surface(iterations, options)
+
+
+async def _start_pivot(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    return w.start_pivot()
+
+
+async def _stop_pivot(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    return await w.stop_pivot()
+
+
+async def _check_plan(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    return await w.check_plan()
+
+
+async def _get_report(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    report = w.report()
+    return Outcome(
+        w.report_json(report), {"ReportStatus": str(report["status"]), "Step": str(report["step"])}
+    )
+
+
+async def _get_status(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    return w.status()
+
+
+async def _reset(w: Workflow, a: Attributes) -> Outcome:
+    a.only()
+    return w.reset()
+
+
+COMMANDS: dict[str, Handler] = {
+    "SelectTools": _select_tools,
+    "SetModel": _set_model,
+    "SetPlannedLandmarks": _set_planned,
+    "CollectLandmark": _collect_landmark,
+    "CollectSurfacePoint": _collect_surface_point,
+    "StartSurfaceSampling": _start_sampling,
+    "StopSurfaceSampling": _stop_sampling,
+    "DeletePoint": _delete_point,
+    "ClearPoints": _clear_points,
+    "RegisterLandmarks": _register_landmarks,
+    "RegisterSurface": _register_surface,
+    "StartPivotCalibration": _start_pivot,
+    "StopPivotCalibration": _stop_pivot,
+    "CheckPlan": _check_plan,
+    "GetReport": _get_report,
+    "GetStatus": _get_status,
+    "Reset": _reset,
+}
+
+
+async def execute(workflow: Workflow, name: str, attributes: Mapping[str, str]) -> Reply:
+    """Run one command to completion, serialised with every other command."""
+    handler = COMMANDS.get(name)
+    if handler is None:
+        known = ", ".join(COMMANDS)
+        return Reply(False, f"Unknown command '{name}'. Known commands: {known}", {})
+    async with workflow.lock:
+        try:
+            outcome = await handler(workflow, Attributes(name, attributes))
+        except CommandFailed as exc:
+            logger.info("%s FAIL: %s", name, exc)
+            return Reply(False, str(exc), dict(exc.metadata))
+        except Exception as exc:
+            logger.exception("%s raised", name)
+            return Reply(False, f"{name}: internal error, nothing changed: {type(exc).__name__}: {exc}", {})
+    logger.info("%s SUCCESS: %.200s", name, outcome.message.splitlines()[0] if outcome.message else "")
+    return Reply(True, outcome.message, dict(outcome.metadata))

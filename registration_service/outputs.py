@@ -1,0 +1,67 @@
+"""The files a session folder holds besides its journal.
+
+``registration-report.json`` (the report), ``registration-errors.csv`` (error table),
+``ReferenceToRas.h5`` (ITK transform Slicer loads), ``CollectedLandmarks.mrk.json`` and
+``SurfacePoints.mrk.json`` (collected points in the Reference frame: put them under the
+ReferenceToRas transform in Slicer), and ``residuals.png`` (per-point residuals).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from registration_service.session import SessionState
+
+logger = logging.getLogger(__name__)
+
+REPORT_NAME = "registration-report.json"
+ERROR_TABLE_NAME = "registration-errors.csv"
+TRANSFORM_NAME = "ReferenceToRas.h5"
+LANDMARKS_NAME = "CollectedLandmarks.mrk.json"
+SURFACE_NAME = "SurfacePoints.mrk.json"
+PLOT_NAME = "residuals.png"
+
+
+def write_session_outputs(folder: Path, state: SessionState, report: dict[str, Any]) -> list[Path]:
+    """Write every output that the current state supports; returns the paths written."""
+    from registration_service.io.points import write_markups_json
+    from registration_service.io.transforms import write_itk_transform
+    from registration_service.report import write_error_table_csv, write_report
+
+    written: list[Path] = []
+    write_report(folder / REPORT_NAME, report)
+    written.append(folder / REPORT_NAME)
+    write_error_table_csv(folder / ERROR_TABLE_NAME, report)
+    written.append(folder / ERROR_TABLE_NAME)
+    matrix = state.reference_to_ras
+    if matrix is not None:
+        write_itk_transform(folder / TRANSFORM_NAME, matrix)
+        written.append(folder / TRANSFORM_NAME)
+    planned = state.planned
+    if state.landmarks:
+        indices = sorted(state.landmarks)
+        labels = [
+            planned.labels[i - 1] if planned is not None and i <= len(planned.labels) else f"L{i}"
+            for i in indices
+        ]
+        positions = np.array([state.landmarks[i].position for i in indices])
+        write_markups_json(folder / LANDMARKS_NAME, labels, positions, name="CollectedLandmarks")
+        written.append(folder / LANDMARKS_NAME)
+    if state.surface:
+        positions = np.array([p.position for p in state.surface])
+        labels = [f"S-{i + 1}" for i in range(len(state.surface))]
+        write_markups_json(folder / SURFACE_NAME, labels, positions, name="SurfacePoints")
+        written.append(folder / SURFACE_NAME)
+    if report.get("landmark_registration") or report.get("surface_registration"):
+        try:
+            from registration_service.residual_plot import write_residual_png
+        except ImportError:
+            logger.debug("residual plot module not available")
+        else:
+            write_residual_png(folder / PLOT_NAME, report)
+            written.append(folder / PLOT_NAME)
+    return written

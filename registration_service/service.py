@@ -1,0 +1,271 @@
+"""The running service: tracker subscription, the OpenIGTLink server on 18945, and publishing.
+
+* Subscriber: an OpenIGTLink client of tracker-server that says hello at header v2 so that the
+  TransformStatus/TransformValid metadata arrives, feeding every TRANSFORM into the PoseBook.
+* Server: commands (v3 COMMAND and legacy CMD_), POINT ``PlannedLandmarks`` and POLYDATA ``Model``
+  from Slicer (RAS, node-local), and the outputs: TRANSFORM ``ReferenceToRas``, POINT
+  ``CollectedLandmarks`` / ``SurfacePoints``, STRING ``RegistrationReport``; a client that connects
+  gets the current outputs at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from protocols.igtl.client import IgtlClient
+from protocols.igtl.codec import (
+    IgtlError,
+    Message,
+    PointBody,
+    PointElement,
+    PolyDataBody,
+    StringBody,
+    TransformBody,
+    best_text_encoding,
+    status_message,
+)
+from protocols.igtl.commands import CommandRequest, CommandResult
+from protocols.igtl.server import ClientConnection, IgtlServer
+from registration_service.commands import execute
+from registration_service.config import ServiceConfig
+from registration_service.poses import PoseBook
+from registration_service.workflow import CommandFailed, Workflow, frame_of
+
+logger = logging.getLogger(__name__)
+
+PLANNED_DEVICE = "PlannedLandmarks"
+MODEL_DEVICE = "Model"
+TRANSFORM_DEVICE = "ReferenceToRas"
+LANDMARKS_DEVICE = "CollectedLandmarks"
+SURFACE_DEVICE = "SurfacePoints"
+REPORT_DEVICE = "RegistrationReport"
+STATUS_ERROR_CONFIG = 10  # OpenIGTLink STATUS code "configuration error"
+MAX_STRING_BYTES = 65535
+PUBLISH_DELAY_S = 0.1
+LANDMARK_RGBA = (255, 128, 0, 255)
+SURFACE_RGBA = (0, 180, 255, 255)
+OUTLIER_RGBA = (255, 0, 0, 255)
+
+
+def triangles_from_polydata(body: PolyDataBody) -> np.ndarray:
+    """Triangles from POLYDATA polygons (fan-triangulated) and triangle strips."""
+    triangles: list[tuple[int, int, int]] = []
+    for cell in body.polygons:
+        if len(cell) < 3:
+            raise CommandFailed(f"POLYDATA 'Model': a polygon has {len(cell)} points (need >= 3)")
+        triangles.extend((cell[0], cell[i], cell[i + 1]) for i in range(1, len(cell) - 1))
+    for strip in body.strips:
+        for i in range(len(strip) - 2):
+            a, b, c = strip[i], strip[i + 1], strip[i + 2]
+            triangles.append((a, b, c) if i % 2 == 0 else (b, a, c))
+    return np.array(triangles, dtype=np.int64).reshape(-1, 3)
+
+
+class RegistrationService:
+    """Owns the event-loop side of the service; :meth:`run` until cancelled."""
+
+    def __init__(self, config: ServiceConfig) -> None:
+        self.config = config
+        self.poses = PoseBook(config.collection.pose_max_age_s)
+        self.workflow = Workflow(config, self.poses)
+        self.tracker = IgtlClient(
+            config.tracker.host,
+            config.tracker.port,
+            on_message=self._on_tracker_message,
+            on_connect=self._on_tracker_connect,
+            on_disconnect=self._on_tracker_disconnect,
+            send_v2_hello=True,
+        )
+        self.server = IgtlServer(
+            config.server.host,
+            config.server.port,
+            on_message=self._on_client_message,
+            on_connect=self._on_client_connect,
+            command_handler=self._on_command,
+        )
+        self._publish_handle: asyncio.TimerHandle | None = None
+        self.workflow.add_outputs_listener(self._schedule_publish)
+
+    # -- life cycle --------------------------------------------------------------------------
+    async def start(self) -> None:
+        self.workflow.open()
+        await self.server.start()
+        await self.tracker.start()
+        state = self.workflow.state
+        logger.info(
+            "session %s %s in %s (step %s); tracker %s:%d",
+            state.session_id,
+            "resumed" if self.workflow.resumed else "started",
+            self.workflow.session.folder if self.workflow.session else "?",
+            state.step,
+            self.config.tracker.host,
+            self.config.tracker.port,
+        )
+
+    async def stop(self) -> None:
+        if self._publish_handle is not None:
+            self._publish_handle.cancel()
+        await self.tracker.close()
+        await self.server.close()
+        self.workflow.close()
+
+    # -- tracker side ------------------------------------------------------------------------
+    def _on_tracker_connect(self) -> None:
+        self.workflow.tracker_connected = True
+
+    def _on_tracker_disconnect(self) -> None:
+        self.workflow.tracker_connected = False
+        logger.warning("tracker-server connection lost; reconnecting")
+
+    def _on_tracker_message(self, msg: Message) -> None:
+        if msg.type != "TRANSFORM" or not isinstance(msg.body, TransformBody):
+            return
+        status = msg.metadata.get("TransformStatus", "OK")
+        valid = msg.metadata.get("TransformValid", "1") != "0"
+        self.poses.update(msg.device_name, np.asarray(msg.body.matrix), status, valid, time.monotonic())
+
+    # -- client side -------------------------------------------------------------------------
+    async def _on_command(self, request: CommandRequest, client: ClientConnection) -> CommandResult:
+        logger.debug("command %s %s from %s", request.name, dict(request.attributes), client.peer)
+        reply = await execute(self.workflow, request.name, request.attributes)
+        if reply.ok:
+            return CommandResult(True, reply.message, "", reply.metadata)
+        return CommandResult(False, reply.message, reply.message, reply.metadata)
+
+    async def _on_client_message(self, client: ClientConnection, msg: Message) -> None:
+        if msg.type == "POINT" and msg.device_name == PLANNED_DEVICE and isinstance(msg.body, PointBody):
+            labels = [p.name for p in msg.body.points]
+            positions = np.array([p.position for p in msg.body.points], dtype=float).reshape(-1, 3)
+            await self._accept_input(
+                client, msg, lambda: self.workflow.set_planned(labels, positions, f"POINT {PLANNED_DEVICE}")
+            )
+        elif (
+            msg.type == "POLYDATA" and msg.device_name == MODEL_DEVICE and isinstance(msg.body, PolyDataBody)
+        ):
+            body = msg.body
+
+            def load() -> Any:
+                triangles = triangles_from_polydata(body)
+                return self.workflow.set_model(np.asarray(body.points), triangles, f"POLYDATA {MODEL_DEVICE}")
+
+            await self._accept_input(client, msg, load)
+        else:
+            logger.debug("ignoring %s %r from %s", msg.type, msg.device_name, client.peer)
+
+    async def _accept_input(self, client: ClientConnection, msg: Message, apply: Any) -> None:
+        async with self.workflow.lock:
+            try:
+                outcome = apply()
+            except CommandFailed as exc:
+                text = f"{msg.type} {msg.device_name!r} refused, nothing changed: {exc}"
+                logger.error("%s", text)
+                with contextlib.suppress(CommandFailed):
+                    self.workflow.record_input_warning(text)
+                client.send(
+                    status_message(
+                        STATUS_ERROR_CONFIG, msg.device_name, error_name="InputRejected", text=text[:1000]
+                    )
+                )
+                return
+        logger.info("%s %r accepted: %s", msg.type, msg.device_name, outcome.message)
+        client.send(status_message(device_name=msg.device_name, text=outcome.message[:1000]))
+
+    async def _on_client_connect(self, client: ClientConnection) -> None:
+        # Give a Slicer-like client a moment to say hello at v2 so the first outputs carry metadata.
+        for _ in range(10):
+            if client.header_version >= 2 or client.closed:
+                break
+            await asyncio.sleep(0.025)
+        for message in self.output_messages():
+            client.send(message)
+
+    # -- publishing --------------------------------------------------------------------------
+    def _schedule_publish(self) -> None:
+        if self._publish_handle is not None:
+            return
+        loop = asyncio.get_running_loop()
+        self._publish_handle = loop.call_later(PUBLISH_DELAY_S, self._publish)
+
+    def _publish(self) -> None:
+        self._publish_handle = None
+        try:
+            messages = self.output_messages()
+        except Exception:
+            logger.exception("building the outputs failed")
+            return
+        for message in messages:
+            self.server.broadcast(message)
+
+    def output_messages(self) -> list[Message]:
+        """The current outputs: ReferenceToRas (once registered), both point lists and the report."""
+        workflow = self.workflow
+        state = workflow.state
+        now = time.time()
+        messages: list[Message] = []
+        matrix = state.reference_to_ras
+        if matrix is not None:
+            surface = (
+                state.surface_result
+                if state.surface_result and state.surface_result.get("status") == "ok"
+                else None
+            )
+            landmark = state.landmark_result or {}
+            rms = surface["surface_distance_mm"]["rms"] if surface else landmark.get("fre_rms_mm", 0.0)
+            expected = (surface or landmark).get("expected_tre_mm")
+            metadata = {
+                "TransformStatus": "OK",
+                "TransformValid": "1",
+                "RegistrationStatus": "ok",
+                "RegistrationStep": "surface" if surface else "landmarks",
+                "RegistrationRMS": f"{float(rms):.4f}",
+                "FRE": f"{float(landmark.get('fre_rms_mm', 0.0)):.4f}",
+                "Session": state.session_id,
+                "Stale": "1" if state.points_changed_since_registration else "0",
+            }
+            if expected is not None:
+                metadata["ExpectedTRE"] = f"{float(expected):.4f}"
+            messages.append(Message("TRANSFORM", TRANSFORM_DEVICE, TransformBody(matrix), now, metadata, 2))
+        planned = state.planned
+        outliers = set(state.surface_result.get("outlier_indices", [])) if state.surface_result else set()
+        landmark_points = tuple(
+            PointElement(
+                (planned.labels[i - 1] if planned and i <= len(planned.labels) else f"L{i}")[:64],
+                tuple(float(v) for v in p.position),  # type: ignore[arg-type]
+                "Selected",
+                LANDMARK_RGBA,
+            )
+            for i, p in sorted(state.landmarks.items())
+        )
+        surface_points = tuple(
+            PointElement(
+                f"S-{i + 1}",
+                tuple(float(v) for v in p.position),  # type: ignore[arg-type]
+                "Unselected" if i in outliers else "Selected",
+                OUTLIER_RGBA if i in outliers else SURFACE_RGBA,
+            )
+            for i, p in enumerate(state.surface)
+        )
+        frame = {"Frame": frame_of(state.pointer), "Session": state.session_id}
+        messages.append(Message("POINT", LANDMARKS_DEVICE, PointBody(landmark_points), now, frame, 2))
+        messages.append(Message("POINT", SURFACE_DEVICE, PointBody(surface_points), now, frame, 2))
+        text = json.dumps(workflow.report(), allow_nan=False)
+        if len(text.encode()) > MAX_STRING_BYTES:
+            compact = {
+                k: v for k, v in workflow.report().items() if k not in ("points", "inputs", "provenance")
+            }
+            compact["truncated"] = "points, inputs and provenance left out (STRING limit); see GetReport"
+            text = json.dumps(compact, allow_nan=False)
+        try:
+            messages.append(
+                Message("STRING", REPORT_DEVICE, StringBody(text, best_text_encoding(text)), now, {}, 2)
+            )
+        except IgtlError as exc:
+            logger.warning("report not published: %s", exc)
+        return messages

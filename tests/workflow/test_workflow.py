@@ -1,0 +1,318 @@
+"""The command table on a real Workflow: success paths, FAIL paths that change nothing, resume, reset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from registration_service.commands import COMMANDS, Reply, execute
+from registration_service.config import ServiceConfig
+from registration_service.poses import PoseBook
+from registration_service.session import JOURNAL_NAME
+from registration_service.workflow import Workflow
+
+from .conftest import POINTER, REFERENCE, TRUE_REFERENCE_TO_RAS, Stylus, spread_points
+
+
+async def run(workflow: Workflow, name: str, **attributes: Any) -> Reply:
+    return await execute(workflow, name, {"Name": name, **{k: str(v) for k, v in attributes.items()}})
+
+
+def snapshot(workflow: Workflow) -> tuple[bytes, str]:
+    """Journal bytes and the report without its generation-time fields."""
+    assert workflow.session is not None
+    report = workflow.report()
+    report.pop("provenance", None)
+    return (workflow.session.folder / JOURNAL_NAME).read_bytes(), json.dumps(report, sort_keys=True)
+
+
+def write_plan(path: Path, points: np.ndarray) -> Path:
+    lines = ["label,x,y,z"] + [f"L{i + 1},{p[0]},{p[1]},{p[2]}" for i, p in enumerate(points)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+async def collect_all(workflow: Workflow, stylus: Stylus, planned: np.ndarray, surface: np.ndarray) -> None:
+    for i, point in enumerate(planned, start=1):
+        stylus.hold_at_model_point(point)
+        reply = await run(workflow, "CollectLandmark", Index=i)
+        assert reply.ok, reply.message
+    for point in surface:
+        stylus.hold_at_model_point(point)
+        reply = await run(workflow, "CollectSurfacePoint")
+        assert reply.ok, reply.message
+
+
+async def test_full_workflow_recovers_ground_truth(
+    workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    planned = spread_points(femur_vertices, 5)
+    surface = spread_points(femur_vertices, 25, first=7)[5:]
+    reply = await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "plan.csv", planned))
+    assert reply.ok, reply.message
+    assert (await run(workflow, "CheckPlan")).ok
+
+    await collect_all(workflow, stylus, planned, surface)
+    landmarks = await run(workflow, "RegisterLandmarks")
+    assert landmarks.ok, landmarks.message
+    assert float(landmarks.metadata["FRE"]) < 0.5
+    assert "FRE" in landmarks.message
+
+    result = await run(workflow, "RegisterSurface", MaxIterations=50)
+    assert result.ok, result.message
+    assert "group,index" in result.metadata["ErrorTable"] or "quantity" in result.metadata["ErrorTable"]
+    matrix = workflow.state.reference_to_ras
+    assert matrix is not None
+    mapped = (
+        matrix @ np.linalg.inv(TRUE_REFERENCE_TO_RAS) @ np.c_[femur_vertices, np.ones(len(femur_vertices))].T
+    ).T
+    tre = np.linalg.norm(mapped[:, :3] - femur_vertices, axis=1)
+    assert tre.mean() < 0.5, tre.mean()
+
+    report_reply = await run(workflow, "GetReport")
+    report = json.loads(report_reply.message)
+    assert report["status"] == "ok"
+    assert report["surface_registration"]["iterations"] >= 1
+    assert len(report["surface_registration"]["residuals_mm"]) == len(surface)
+    assert report["landmark_registration"]["fre_rms_mm"] == pytest.approx(
+        float(landmarks.metadata["FRE"]), abs=1e-3
+    )
+    folder = workflow.session.folder if workflow.session else Path()
+    for name in (
+        "registration-report.json",
+        "registration-errors.csv",
+        "ReferenceToRas.h5",
+        "CollectedLandmarks.mrk.json",
+        "SurfacePoints.mrk.json",
+    ):
+        assert (folder / name).is_file(), name
+
+    from registration_service.io.transforms import read_itk_transform
+
+    np.testing.assert_allclose(read_itk_transform(folder / "ReferenceToRas.h5"), matrix, atol=1e-6)
+
+
+async def test_resume_after_restart_and_reset_keeps_old_session(
+    config: ServiceConfig, workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    planned = spread_points(femur_vertices, 4)
+    assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "p.csv", planned))).ok
+    for i, point in enumerate(planned[:3], start=1):
+        stylus.hold_at_model_point(point)
+        assert (await run(workflow, "CollectLandmark", Index=i)).ok
+    before = workflow.report()["points"]
+    folder = workflow.session.folder if workflow.session else None
+    workflow.close()  # process stops without finishing the session
+
+    again = Workflow(config, PoseBook(0.5))
+    again.open()
+    try:
+        assert again.resumed and again.session is not None and again.session.folder == folder
+        assert again.report()["points"] == before
+        reply = await run(again, "Reset")
+        assert reply.ok, reply.message
+        assert reply.metadata["PreviousSession"] != reply.metadata["Session"]
+        assert again.state.landmarks == {}
+        assert again.state.planned is not None  # the plan carries over
+        assert folder is not None and (folder / JOURNAL_NAME).is_file()
+    finally:
+        again.close()
+    third = Workflow(config, PoseBook(0.5))
+    third.open()
+    try:
+        assert third.resumed and third.session is not None and third.session.folder != folder
+    finally:
+        third.close()
+
+
+async def test_truncated_journal_resumes_everything_acknowledged(
+    config: ServiceConfig, workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    planned = spread_points(femur_vertices, 4)
+    assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "p.csv", planned))).ok
+    for i, point in enumerate(planned, start=1):
+        stylus.hold_at_model_point(point)
+        assert (await run(workflow, "CollectLandmark", Index=i)).ok
+    assert workflow.session is not None
+    path = workflow.session.folder / JOURNAL_NAME
+    workflow.close()
+    data = path.read_bytes()
+    path.write_bytes(
+        data + b'{"type":"landmark_collected","index":2,"posit'
+    )  # killed mid-write of a 5th record
+    again = Workflow(config, PoseBook(0.5))
+    again.open()
+    try:
+        assert sorted(again.state.landmarks) == [1, 2, 3, 4]
+        assert path.read_bytes() == data
+    finally:
+        again.close()
+
+
+@pytest.mark.parametrize(
+    ("name", "attributes", "reason"),
+    [
+        ("NoSuchCommand", {}, "Unknown command"),
+        ("getstatus", {}, "Unknown command"),
+        ("CollectLandmark", {}, "Index is required"),
+        ("CollectLandmark", {"Index": "abc"}, "must be an integer"),
+        ("CollectLandmark", {"Index": "0"}, ">= 1"),
+        ("CollectLandmark", {"Index": "99"}, "out of range"),
+        ("CollectLandmark", {"Index": "1", "Bogus": "1"}, "unknown attribute Bogus"),
+        ("SetModel", {}, "File is required"),
+        ("SetModel", {"File": "/nonexistent/bone.stl"}, "not found"),
+        ("SetPlannedLandmarks", {"File": "/nonexistent/p.fcsv"}, "not found"),
+        ("DeletePoint", {"Group": "Landmarks", "Index": "1"}, "has not been collected"),
+        ("DeletePoint", {"Group": "Nope", "Index": "1"}, "Group must be one of"),
+        ("DeletePoint", {"Group": "Surface", "Index": "3"}, "does not exist"),
+        ("ClearPoints", {"Group": "Everything"}, "Group must be one of"),
+        ("RegisterLandmarks", {}, "at least 3"),
+        ("RegisterSurface", {}, "RegisterLandmarks first"),
+        ("RegisterSurface", {"MaxIterations": "-3"}, ">= 1"),
+        ("RegisterSurface", {"Robust": "maybe"}, "true/false"),
+        ("StartSurfaceSampling", {"MinDistanceMm": "-1"}, "MinDistanceMm"),
+        ("StartSurfaceSampling", {"MinDistanceMm": "nan"}, "finite"),
+        ("StopSurfaceSampling", {}, "not running"),
+        ("StopPivotCalibration", {}, "not running"),
+        ("StartPivotCalibration", {}, "never received"),
+        ("SelectTools", {}, "Pointer and/or Reference"),
+        ("SelectTools", {"Pointer": "ANameLongerThanTwentyBytes"}, "not a valid transform name"),
+        ("CollectSurfacePoint", {}, "never received"),
+    ],
+)
+async def test_failures_change_nothing(
+    workflow: Workflow,
+    femur_vertices: np.ndarray,
+    tmp_path: Path,
+    name: str,
+    attributes: dict[str, str],
+    reason: str,
+) -> None:
+    assert (
+        await run(
+            workflow,
+            "SetPlannedLandmarks",
+            File=write_plan(tmp_path / "p.csv", spread_points(femur_vertices, 4)),
+        )
+    ).ok
+    before = snapshot(workflow)
+    reply = await execute(workflow, name, {"Name": name, **attributes})
+    assert not reply.ok
+    assert reason in reply.message
+    assert snapshot(workflow) == before
+
+
+async def test_broken_and_degenerate_inputs_are_refused(workflow: Workflow, tmp_path: Path) -> None:
+    before = snapshot(workflow)
+    broken = tmp_path / "broken.stl"
+    broken.write_bytes(b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0\n")
+    reply = await run(workflow, "SetModel", File=broken)
+    assert not reply.ok and "broken.stl" in reply.message
+    collinear = write_plan(tmp_path / "line.csv", np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], dtype=float))
+    assert (
+        await run(workflow, "SetPlannedLandmarks", File=collinear)
+    ).ok  # a plan may be poor; CheckPlan says so
+    check = await run(workflow, "CheckPlan")
+    assert not check.ok and "collinear" in check.message
+    two = write_plan(tmp_path / "two.csv", np.array([[0, 0, 0], [10, 0, 0]], dtype=float))
+    after_line = snapshot(workflow)
+    reply = await run(workflow, "SetPlannedLandmarks", File=two)
+    assert not reply.ok and "at least 3" in reply.message
+    assert snapshot(workflow) == after_line
+    assert before != after_line
+
+
+async def test_collection_refused_while_invalid_or_moving(
+    workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    planned = spread_points(femur_vertices, 4)
+    assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "p.csv", planned))).ok
+    before = snapshot(workflow)
+    tip = stylus.hold_at_model_point(planned[0])
+    stylus.hold(tip, frames=1, status="OUT_OF_VIEW", valid=False)
+    reply = await run(workflow, "CollectLandmark", Index=1)
+    assert not reply.ok and "OUT_OF_VIEW" in reply.message
+
+    stylus.sweep(tip, tip + np.array([30.0, 0, 0]))
+    reply = await run(workflow, "CollectLandmark", Index=1)
+    assert not reply.ok and "stylus moving" in reply.message
+    assert snapshot(workflow) == before
+
+    stylus.hold(tip)
+    workflow.poses.max_age_s = 1e-3  # the last frame is already older than that: tool lost
+    reply = await run(workflow, "CollectLandmark", Index=1)
+    assert not reply.ok and "not updated" in reply.message
+    workflow.poses.max_age_s = 0.5
+    assert snapshot(workflow) == before
+
+
+async def test_delete_and_clear(
+    workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    planned = spread_points(femur_vertices, 4)
+    assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "p.csv", planned))).ok
+    await collect_all(workflow, stylus, planned[:2], spread_points(femur_vertices, 3, first=11))
+    assert sorted(workflow.state.landmarks) == [1, 2] and len(workflow.state.surface) == 3
+    assert (await run(workflow, "DeletePoint", Group="Landmarks", Index=1)).ok
+    assert sorted(workflow.state.landmarks) == [2]
+    assert (await run(workflow, "DeletePoint", Group="Surface", Index=2)).ok
+    assert len(workflow.state.surface) == 2
+    assert (await run(workflow, "ClearPoints", Group="Surface")).ok
+    assert workflow.state.surface == [] and sorted(workflow.state.landmarks) == [2]
+    status = await run(workflow, "GetStatus")
+    assert status.ok and status.metadata["Landmarks"] == "1" and status.metadata["SurfacePoints"] == "0"
+
+
+async def test_continuous_surface_sampling_keeps_spacing(workflow: Workflow, stylus: Stylus) -> None:
+    start = await run(workflow, "StartSurfaceSampling", MinDistanceMm=10)
+    assert start.ok, start.message
+    stylus.sweep(np.array([0.0, 0, 0]), np.array([100.0, 0, 0]), frames=200)
+    stop = await run(workflow, "StopSurfaceSampling")
+    assert stop.ok
+    points = np.array([p.position for p in workflow.state.surface])
+    assert 9 <= len(points) <= 11
+    gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    assert gaps.min() >= 10.0 - 1e-9
+    stylus.sweep(np.array([200.0, 0, 0]), np.array([300.0, 0, 0]), frames=50)
+    assert len(workflow.state.surface) == len(points)  # stopped means stopped
+
+
+async def test_pivot_calibration_recovers_tip(workflow: Workflow, stylus: Stylus) -> None:
+    import time
+
+    from scipy.spatial.transform import Rotation
+
+    pivot = np.array([5.0, -3.0, 20.0])
+    stylus.hold(pivot, frames=1)
+    assert (await run(workflow, "StartPivotCalibration")).ok
+    before = workflow.state.tip_calibration.copy() if workflow.state.tip_calibration is not None else None
+    rng = np.random.default_rng(5)
+    now = time.monotonic()
+    for k in range(120):
+        rotation = Rotation.from_rotvec(np.radians(rng.uniform(-30, 30, 3))).as_matrix()
+        pose = stylus.pose_for_tip(pivot, rotation)
+        pose[:3, 3] += rng.normal(0, 0.05, 3)
+        workflow.poses.update(POINTER, pose, "OK", True, now - (120 - k) * 0.01)
+        workflow.poses.update(REFERENCE, np.eye(4), "OK", True, now - (120 - k) * 0.01)
+    reply = await run(workflow, "StopPivotCalibration")
+    assert reply.ok, reply.message
+    assert workflow.state.tip_calibration is not None and before is not None
+    np.testing.assert_allclose(workflow.state.tip_calibration[:3, 3], [0, 0, -160], atol=0.5)
+    assert workflow.state.tip_calibration_source == "pivot"
+
+    stylus.hold(pivot, frames=1)
+    assert (await run(workflow, "StartPivotCalibration")).ok
+    stylus.hold(pivot, frames=30)  # no rotation at all
+    calibrated = workflow.state.tip_calibration.copy()
+    reply = await run(workflow, "StopPivotCalibration")
+    assert not reply.ok and "kept" in reply.message
+    np.testing.assert_array_equal(workflow.state.tip_calibration, calibrated)
+
+
+def test_every_contract_command_is_in_the_table() -> None:
+    contract = ["SelectTools", "SetModel", "SetPlannedLandmarks", "CollectLandmark", "CollectSurfacePoint", "StartSurfaceSampling", "StopSurfaceSampling", "DeletePoint", "ClearPoints", "RegisterLandmarks", "RegisterSurface", "StartPivotCalibration", "StopPivotCalibration", "CheckPlan", "GetReport", "GetStatus", "Reset"]
+    assert sorted(COMMANDS) == sorted(contract)

@@ -1,0 +1,184 @@
+"""``vicra-sim``: a simulated NDI Polaris Vicra serving the Combined API on a pty or over TCP."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+import time
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+from .control import Controller, ControlServer
+from .engine import DEFAULT_FREEZE_TAG, EngineConfig, VicraEngine
+from .model import ModelError, load_ply
+from .pty_link import PtyLink
+from .scene import Scene
+from .tcp_link import TcpLink
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "registration_service" / "data" / "ProximalFemur.ply"
+DEFAULT_TCP_PORT = 8765
+
+
+def _version() -> str:
+    try:
+        return version("navreg")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _host_port(text: str, default_port: int | None = None) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = text, str(default_port) if default_port is not None else ""
+    try:
+        number = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT") from None
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(f"port {number} out of range")
+    return host or "127.0.0.1", number
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vicra-sim",
+        description="Simulated NDI Polaris Vicra speaking the Combined API byte protocol. "
+        "With --pty the first stdout line is the serial device path; with --tcp it is HOST:PORT. "
+        "With --control the next line is 'control HOST:PORT'. See docs/vicra-sim.md.",
+    )
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (serial emulation)")
+    where.add_argument(
+        "--tcp",
+        nargs="?",
+        const=f"127.0.0.1:{DEFAULT_TCP_PORT}",
+        metavar="HOST:PORT",
+        help=f"serve over TCP like a Vega (default 127.0.0.1:{DEFAULT_TCP_PORT}; port 0 picks a free one)",
+    )
+    p.add_argument("--control", metavar="HOST:PORT", help="open the JSON-lines control interface")
+    p.add_argument(
+        "--model", type=Path, default=DEFAULT_MODEL, help="phantom surface, PLY (default: bundled femur)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument(
+        "--noise-mm", type=float, default=0.25, help="RMS tracker error at the stylus tip, mm (0.25)"
+    )
+    p.add_argument("--rate-hz", type=float, default=20.0, help="frame rate (default 20)")
+    p.add_argument("--frame-increment", type=int, default=1, help="frame counter step per frame (default 1)")
+    p.add_argument(
+        "--initial-frame", type=int, default=0, help="first frame number (u32; to test wrap-around)"
+    )
+    p.add_argument(
+        "--freeze-tag", default=DEFAULT_FREEZE_TAG, help=f"VER 'Freeze Tag:' value ({DEFAULT_FREEZE_TAG!r})"
+    )
+    p.add_argument(
+        "--break-silence-ms",
+        type=float,
+        default=150.0,
+        help="silence after a host flush that counts as a serial break (default 150)",
+    )
+    p.add_argument("--no-strict-baud", action="store_true", help="answer even when the host baud differs")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    return p
+
+
+def _check(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    if not args.model.is_file():
+        parser.error(f"--model {args.model}: no such file")
+    if not (0 < args.rate_hz <= 1000):
+        parser.error(f"--rate-hz must be in (0, 1000], got {args.rate_hz}")
+    if not (0 <= args.noise_mm <= 10):
+        parser.error(f"--noise-mm must be in [0, 10], got {args.noise_mm}")
+    if not (1 <= args.frame_increment <= 1000):
+        parser.error(f"--frame-increment must be in [1, 1000], got {args.frame_increment}")
+    if not (0 <= args.initial_frame <= 0xFFFFFFFF):
+        parser.error("--initial-frame must be a u32")
+    if not (10 <= args.break_silence_ms <= 5000):
+        parser.error("--break-silence-ms must be in [10, 5000]")
+    if not args.freeze_tag.isascii() or any(c in args.freeze_tag for c in "\r\n"):
+        parser.error("--freeze-tag must be one line of ASCII")
+    for name in ("tcp", "control"):
+        value = getattr(args, name)
+        if value is not None:
+            try:
+                setattr(args, name, _host_port(value, DEFAULT_TCP_PORT if name == "tcp" else None))
+            except argparse.ArgumentTypeError as exc:
+                parser.error(f"--{name}: {exc}")
+
+
+async def _run(args: argparse.Namespace, scene: Scene) -> int:
+    loop = asyncio.get_running_loop()
+    config = EngineConfig(
+        rate_hz=args.rate_hz,
+        frame_increment=args.frame_increment,
+        initial_frame=args.initial_frame,
+        noise_mm=args.noise_mm,
+        seed=args.seed,
+        freeze_tag=args.freeze_tag,
+    )
+    engine = VicraEngine(scene, time.monotonic, config)
+    pty: PtyLink | None = None
+    tcp: TcpLink | None = None
+    if args.pty:
+        pty = PtyLink(engine, args.break_silence_ms / 1000.0, strict_baud=not args.no_strict_baud)
+        pty.start(loop)
+        first_line = pty.path
+    else:
+        tcp = TcpLink(engine)
+        try:
+            host, port = await tcp.start(*args.tcp)
+        except OSError as exc:
+            print(f"vicra-sim: cannot listen on {args.tcp[0]}:{args.tcp[1]}: {exc}", file=sys.stderr)
+            return 1
+        first_line = f"{host}:{port}"
+    print(first_line, flush=True)
+    control: ControlServer | None = None
+    if args.control is not None:
+        control = ControlServer(Controller(engine, pty.serial_break if pty else None))
+        try:
+            host, port = await control.start(*args.control)
+        except OSError as exc:
+            print(
+                f"vicra-sim: cannot listen on control {args.control[0]}:{args.control[1]}: {exc}",
+                file=sys.stderr,
+            )
+            return 1
+        print(f"control {host}:{port}", flush=True)
+    logger.info("vicra-sim serving on %s", first_line)
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await stop.wait()
+    if control is not None:
+        await control.close()
+    if tcp is not None:
+        await tcp.close()
+    if pty is not None:
+        pty.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check(args, parser)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(
+        level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr
+    )
+    try:
+        scene = Scene(load_ply(args.model))
+    except (ModelError, OSError) as exc:
+        print(f"vicra-sim: --model {args.model}: {exc}", file=sys.stderr)
+        return 2
+    return asyncio.run(_run(args, scene))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""Control interface: TCP, one JSON object per line each way (docs/vicra-sim.md)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+from collections.abc import Callable
+from typing import Any
+
+from .engine import FAULT_KINDS, VicraEngine
+from .scene import SceneError
+
+logger = logging.getLogger(__name__)
+
+MAX_LINE = 1 << 16
+
+
+class ControlError(ValueError):
+    pass
+
+
+def _field(request: dict[str, Any], name: str) -> Any:
+    if name not in request:
+        raise ControlError(f"missing field {name!r}")
+    return request[name]
+
+
+def _number(request: dict[str, Any], name: str, default: float | None = None) -> float:
+    value = request.get(name, default)
+    if value is None:
+        raise ControlError(f"missing field {name!r}")
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ControlError(f"{name} must be a finite number")
+    return float(value)
+
+
+def _tool(request: dict[str, Any], engine: VicraEngine) -> str:
+    name = _field(request, "tool")
+    if not isinstance(name, str) or name not in engine.scene.tools:
+        raise ControlError(f"unknown tool {name!r} (one of {', '.join(engine.scene.tools)})")
+    return name
+
+
+class Controller:
+    """Executes control requests against the engine and its scene. Every request is validated
+    before anything changes."""
+
+    def __init__(self, engine: VicraEngine, serial_break: Callable[[], None] | None = None) -> None:
+        self.engine = engine
+        self.serial_break = serial_break
+
+    def handle_text(self, line: str) -> dict[str, Any]:
+        try:
+            request = json.loads(line)
+        except json.JSONDecodeError as exc:
+            return {"ok": False, "error": f"bad JSON: {exc.msg}"}
+        if not isinstance(request, dict):
+            return {"ok": False, "error": "request must be a JSON object"}
+        return self.handle(request)
+
+    def handle(self, request: dict[str, Any]) -> dict[str, Any]:
+        cmd = request.get("cmd")
+        handler = getattr(self, f"_do_{cmd}", None) if isinstance(cmd, str) else None
+        if handler is None:
+            return {"ok": False, "error": f"unknown cmd {cmd!r}"}
+        try:
+            result: dict[str, Any] = handler(request)
+        except (ControlError, SceneError, ValueError) as exc:
+            return {"ok": False, "error": str(exc)}
+        logger.info("control %s ok", cmd)
+        return {"ok": True, **result}
+
+    def _now(self) -> float:
+        return self.engine.clock()
+
+    def _do_place_tip(self, request: dict[str, Any]) -> dict[str, Any]:
+        pose = self.engine.scene.place_tip(_field(request, "point"), self._now())
+        return {"StylusToTracker": pose.tolist()}
+
+    def _do_hide(self, request: dict[str, Any]) -> dict[str, Any]:
+        self.engine.scene.set_visible(_tool(request, self.engine), False)
+        return {}
+
+    def _do_show(self, request: dict[str, Any]) -> dict[str, Any]:
+        self.engine.scene.set_visible(_tool(request, self.engine), True)
+        return {}
+
+    def _do_move_reference(self, request: dict[str, Any]) -> dict[str, Any]:
+        self.engine.scene.move_reference(_field(request, "matrix"), self._now())
+        return {}
+
+    def _do_move_tool(self, request: dict[str, Any]) -> dict[str, Any]:
+        self.engine.scene.move_tool(_tool(request, self.engine), _field(request, "matrix"), self._now())
+        return {}
+
+    def _do_pivot(self, request: dict[str, Any]) -> dict[str, Any]:
+        self.engine.scene.start_pivot(
+            _field(request, "center"),
+            _number(request, "angle_deg"),
+            _number(request, "period_s", 4.0),
+            self._now(),
+        )
+        return {}
+
+    def _do_fault(self, request: dict[str, Any]) -> dict[str, Any]:
+        kind = _field(request, "kind")
+        if kind not in FAULT_KINDS:
+            raise ControlError(f"unknown fault kind {kind!r} (one of {', '.join(FAULT_KINDS)})")
+        self.engine.fault(kind, _number(request, "duration_s", 1.0))
+        return {}
+
+    def _do_serial_break(self, request: dict[str, Any]) -> dict[str, Any]:
+        if self.serial_break is None:
+            raise ControlError("no serial line to break (TCP mode)")
+        self.serial_break()
+        return {}
+
+    def _do_ground_truth(self, request: dict[str, Any]) -> dict[str, Any]:
+        frame = self.engine.current_frame()
+        return {**self.engine.scene.ground_truth(self.engine.frame_time(frame)), "frame": frame}
+
+    def _do_status(self, request: dict[str, Any]) -> dict[str, Any]:
+        visible = {name: state.visible for name, state in self.engine.scene.tools.items()}
+        return {**self.engine.status(), "visible": visible}
+
+
+class ControlServer:
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
+        self._server: asyncio.base_events.Server | None = None
+
+    async def start(self, host: str, port: int) -> tuple[str, int]:
+        self._server = await asyncio.start_server(self._serve, host, port, limit=MAX_LINE)
+        sock = self._server.sockets[0].getsockname()
+        return str(sock[0]), int(sock[1])
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                try:
+                    line = await reader.readline()
+                except ValueError:
+                    reply: dict[str, Any] = {"ok": False, "error": f"line longer than {MAX_LINE} bytes"}
+                    writer.write((json.dumps(reply) + "\n").encode())
+                    break
+                if not line:
+                    break
+                if not line.strip():
+                    continue
+                reply = self.controller.handle_text(line.decode("utf-8", "replace"))
+                writer.write((json.dumps(reply) + "\n").encode())
+                await writer.drain()
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            writer.close()
+            with contextlib.suppress(ConnectionError, OSError):
+                await writer.wait_closed()

@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-TRE_SAMPLE_SIZE = 512  # vertices kept for worst-case expected TRE over the model
+TRE_SAMPLE_SIZE = 256  # vertices kept for worst-case expected TRE over the model
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +36,7 @@ class PreparedModel:
     diameter_mm: float  # bounding-box diagonal
     tre_sample: FloatArray  # (K, 3) spread vertices for the worst expected TRE over the model
     removed_faces: int  # degenerate (zero-area) faces dropped at preparation
+    bounding_box_corners: FloatArray  # (8, 3)
     _scene: Any = field(repr=False)
 
     @property
@@ -109,6 +110,7 @@ def prepare_model(vertices: ArrayLike, triangles: ArrayLike) -> PreparedModel:
         diameter_mm=scale,
         tre_sample=_frozen(sample),
         removed_faces=removed,
+        bounding_box_corners=_frozen(_corners(points[used])),
         _scene=scene,
     )
 
@@ -136,6 +138,13 @@ def distance_stats(distances: ArrayLike) -> dict[str, float]:
         "max": float(d.max()),
         "min": float(d.min()),
     }
+
+
+def _corners(points: FloatArray) -> FloatArray:
+    low, high = points.min(axis=0), points.max(axis=0)
+    return np.array(
+        [[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
+    )
 
 
 def _frozen(array: NDArray[Any]) -> NDArray[Any]:

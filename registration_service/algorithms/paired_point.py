@@ -11,7 +11,7 @@ from numpy.typing import ArrayLike, NDArray
 from ._checks import as_points, as_positive, check_spread
 from .errors import RegistrationInputError
 from .rigid import apply, homogeneous
-from .tre import expected_tre
+from .tre import fitzpatrick_tre
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -82,7 +82,7 @@ def register_paired_points(
         count = int(used.sum())
         expected_fre = fle * float(np.sqrt(max(1.0 - 2.0 / count, 0.0)))
         expected_tre_centre = float(
-            expected_tre(target[used], target[used].mean(axis=0, keepdims=True), fle)[0]
+            fitzpatrick_tre(target[used], target[used].mean(axis=0, keepdims=True), fle)[0]
         )
         worst = int(np.argmax(np.where(used, residuals, -1.0)))
         if count == 3:

@@ -6,8 +6,8 @@ The pose T (reference frame -> model RAS) minimises, in χ² units,
 
 where r_i = n_i · (T s_i − q_i) is the point-to-plane residual of surface point s_i against the exact closest
 point q_i on the triangle mesh (normal n_i of the triangle q_i lies on), ρ is Tukey's biweight with cut-off
-c = 4.685 · max(1.4826 · median|r|, σ_s) (so the kernel follows the residuals while the fit settles and never
-shrinks below the tracker noise), σ_s = tracker noise / √3 (per-axis) and σ_l = landmark error / √3. Keeping the
+c = 4.685 · max(1.4826 · median|r|, 2σ_s) (so the kernel follows the residuals while the fit settles and never
+shrinks below a few times the tracker noise), σ_s = tracker noise / √3 (per-axis) and σ_l = landmark error / √3. Keeping the
 landmarks in the objective, weighted by their localisation error, is what stops a few surface points from
 sliding the bone along itself. Each iteration solves the 6x6 normal equations for ξ = (ω, v) applied about the
 model centre c₀: x' = exp(ω)(x − c₀) + c₀ + v. Several starts (the initial pose and rotations of it about the
@@ -47,9 +47,12 @@ class SurfaceOptions:
     """Tunable parts of ``register_surface`` (all thresholds in mm)."""
 
     max_iterations: int = 30
-    tolerance_mm: float = 1e-3  # convergence: largest displacement of the model by the last step
+    tolerance_mm: float = 0.01  # convergence: largest displacement of the model by the last step
     start_rotations_deg: tuple[float, ...] = (4.0,)  # each angle adds 6 starts (± about x, y, z)
     robust: bool = True
+    kernel_floor_sigmas: float = (
+        2.0  # the Tukey scale never drops below this many σ_s (efficiency at the Gaussian)
+    )
     max_outlier_fraction: float = 0.2
     max_expected_tre_mm: float = 2.0  # failed above this (at the model centre)
     warn_expected_tre_mm: float = 1.0  # warned above this (worst over the model)
@@ -145,7 +148,17 @@ def register_surface(
     probes = _probe_points(model, planned)
 
     rotations, translations = _starts(start, pivot, opts.start_rotations_deg)
-    solver = _Solver(model, surface, measured, planned, centre, sigma_s, sigma_l, opts.robust)
+    solver = _Solver(
+        model,
+        surface,
+        measured,
+        planned,
+        centre,
+        sigma_s,
+        sigma_l,
+        opts.robust,
+        opts.kernel_floor_sigmas * sigma_s,
+    )
     rotations, translations, iterations, converged = solver.run(rotations, translations, opts, probes)
     iterated = time.perf_counter()
 
@@ -250,6 +263,7 @@ class _Solver:
         sigma_s: float,
         sigma_l: float,
         robust: bool,
+        scale_floor: float,
     ) -> None:
         self.model = model
         self.surface = surface
@@ -260,36 +274,41 @@ class _Solver:
         self.w_l = 1.0 / sigma_l**2
         self.sigma_s = sigma_s
         self.robust = robust
+        self.scale_floor = scale_floor
 
     def _surface_terms(self, rotations: FloatArray, translations: FloatArray) -> dict[str, FloatArray]:
-        mapped = np.einsum("kij,nj->kni", rotations, self.surface) + translations[:, None, :]
+        mapped = np.matmul(self.surface, rotations.transpose(0, 2, 1)) + translations[:, None, :]
         count, points = mapped.shape[:2]
         closest, faces = self.model.closest_points(mapped.reshape(-1, 3))
-        closest = closest.reshape(count, points, 3)
         normals = self.model.face_normals[faces].reshape(count, points, 3)
-        offset = mapped - closest
-        residual = np.einsum("kni,kni->kn", normals, offset)
-        jacobian = np.concatenate([np.cross(mapped - self.centre, normals), normals], axis=2)
-        scale = np.maximum(MAD_TO_SIGMA * np.median(np.abs(residual), axis=1), self.sigma_s)
-        cut = TUKEY_C * scale
+        offset = mapped - closest.reshape(count, points, 3)
+        residual = (normals * offset).sum(axis=2)
+        arm = mapped - self.centre
+        jacobian = np.empty((count, points, 6))
+        jacobian[..., 0] = arm[..., 1] * normals[..., 2] - arm[..., 2] * normals[..., 1]
+        jacobian[..., 1] = arm[..., 2] * normals[..., 0] - arm[..., 0] * normals[..., 2]
+        jacobian[..., 2] = arm[..., 0] * normals[..., 1] - arm[..., 1] * normals[..., 0]
+        jacobian[..., 3:] = normals
+        scale = np.maximum(MAD_TO_SIGMA * np.median(np.abs(residual), axis=1), self.scale_floor)
         return {
             "residual": residual,
-            "distance": np.linalg.norm(offset, axis=2),
+            "distance": np.sqrt((offset**2).sum(axis=2)),
             "jacobian": jacobian,
-            "cut": cut,
+            "cut": TUKEY_C * scale,
         }
 
     def _landmark_terms(
         self, rotations: FloatArray, translations: FloatArray
     ) -> tuple[FloatArray, FloatArray] | None:
+        """Landmark errors (K, 3L) and their Jacobians (K, 3L, 6), rows ordered landmark by landmark."""
         if self.measured.shape[0] == 0:
             return None
-        mapped = np.einsum("kij,lj->kli", rotations, self.measured) + translations[:, None, :]
-        error = mapped - self.planned
-        jacobian = np.empty((*mapped.shape, 6))
+        mapped = np.matmul(self.measured, rotations.transpose(0, 2, 1)) + translations[:, None, :]
+        count, landmarks = mapped.shape[:2]
+        jacobian = np.empty((count, landmarks, 3, 6))
         jacobian[..., :3] = -skew(mapped - self.centre)
         jacobian[..., 3:] = np.eye(3)
-        return error, jacobian
+        return (mapped - self.planned).reshape(count, -1), jacobian.reshape(count, -1, 6)
 
     def _weights(self, residual: FloatArray, cut: FloatArray) -> FloatArray:
         if not self.robust:
@@ -304,33 +323,35 @@ class _Solver:
         converged = np.zeros(rotations.shape[0], dtype=bool)
         radius = float(np.linalg.norm(probes - self.centre, axis=1).max())
         iterations = 0
-        merge_at = 3
+        merge_at = 2
         for iteration in range(1, opts.max_iterations + 1):
             iterations = iteration
-            active = np.flatnonzero(~converged)
-            if active.size == 0:
+            if converged.all():
                 iterations -= 1
                 break
+            active: slice | NDArray[np.intp] = (
+                slice(None) if not converged.any() else np.flatnonzero(~converged)
+            )
             terms = self._surface_terms(rotations[active], translations[active])
-            weights = self._weights(terms["residual"], terms["cut"]) * self.w_s
             jac = terms["jacobian"]
-            hessian = np.einsum("kn,kna,knb->kab", weights, jac, jac)
-            gradient = np.einsum("kn,kna,kn->ka", weights, jac, terms["residual"])
+            weighted = jac * (self._weights(terms["residual"], terms["cut"]) * self.w_s)[..., None]
+            hessian = np.matmul(weighted.transpose(0, 2, 1), jac)
+            gradient = np.matmul(weighted.transpose(0, 2, 1), terms["residual"][..., None])[..., 0]
             landmarks = self._landmark_terms(rotations[active], translations[active])
             if landmarks is not None:
                 error, ljac = landmarks
-                hessian += self.w_l * np.einsum("klia,klib->kab", ljac, ljac)
-                gradient += self.w_l * np.einsum("klia,kli->ka", ljac, error)
-            damping = 1e-12 * np.trace(hessian, axis1=1, axis2=2)[:, None, None] * np.eye(6)
-            step = -np.linalg.solve(hessian + damping, gradient[..., None])[..., 0]
+                ljac_t = ljac.transpose(0, 2, 1)
+                hessian += self.w_l * np.matmul(ljac_t, ljac)
+                gradient += self.w_l * np.matmul(ljac_t, error[..., None])[..., 0]
+            step = -_solve(hessian, gradient)
             step_rotation = rotation_from_vector(step[:, :3])
             rotations[active] = step_rotation @ rotations[active]
             translations[active] = (
-                np.einsum("kij,kj->ki", step_rotation, translations[active] - self.centre)
+                np.matmul(step_rotation, (translations[active] - self.centre)[..., None])[..., 0]
                 + self.centre
                 + step[:, 3:]
             )
-            moved = np.linalg.norm(step[:, :3], axis=1) * radius + np.linalg.norm(step[:, 3:], axis=1)
+            moved = np.sqrt((step[:, :3] ** 2).sum(axis=1)) * radius + np.sqrt((step[:, 3:] ** 2).sum(axis=1))
             converged[active] = moved < opts.tolerance_mm
             if iteration == merge_at and rotations.shape[0] > 1:
                 keep = _distinct(rotations, translations, probes, opts.ambiguity_mm / 4.0)
@@ -350,7 +371,7 @@ class _Solver:
         objective = self.w_s * surface_cost.sum(axis=1)
         landmarks = self._landmark_terms(rotations, translations)
         if landmarks is not None:
-            objective = objective + self.w_l * (landmarks[0] ** 2).sum(axis=(1, 2))
+            objective = objective + self.w_l * (landmarks[0] ** 2).sum(axis=1)
         terms["objective"] = objective
         return terms
 
@@ -365,6 +386,14 @@ class _Solver:
             ljac[..., 3:] = np.eye(3)
             information = information + self.w_l * np.einsum("lia,lib->ab", ljac, ljac)
         return np.asarray(information, dtype=np.float64)
+
+
+def _solve(hessian: FloatArray, gradient: FloatArray) -> FloatArray:
+    """Batched 6x6 solves; a singular system (too few constraints) falls back to the least-norm step."""
+    try:
+        return np.asarray(np.linalg.solve(hessian, gradient[..., None])[..., 0], dtype=np.float64)
+    except np.linalg.LinAlgError:
+        return np.asarray(np.matmul(np.linalg.pinv(hessian), gradient[..., None])[..., 0], dtype=np.float64)
 
 
 def _options(options: dict[str, Any], max_iterations: int | None) -> SurfaceOptions:
@@ -398,10 +427,7 @@ def _starts(
 
 def _probe_points(model: PreparedModel, planned: FloatArray) -> FloatArray:
     """Points (model space) used to compare poses: the model's bounding-box corners and the landmarks."""
-    low, high = model.vertices.min(axis=0), model.vertices.max(axis=0)
-    corners = np.array(
-        [[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
-    )
+    corners = model.bounding_box_corners
     return np.vstack([corners, planned]) if planned.shape[0] else corners
 
 

@@ -27,7 +27,11 @@ def expected_tre(fiducials: ArrayLike, targets: ArrayLike, fle_mm: float) -> Flo
     points = as_points("fiducials", fiducials, min_count=3)
     check_spread("fiducials", points)
     where = as_points("targets", targets, min_count=1)
-    fle = as_positive("fle_mm", fle_mm)
+    return fitzpatrick_tre(points, where, as_positive("fle_mm", fle_mm))
+
+
+def fitzpatrick_tre(points: FloatArray, where: FloatArray, fle: float) -> FloatArray:
+    """``expected_tre`` on inputs already validated."""
     centred = points - points.mean(axis=0)
     _, _, axes = np.linalg.svd(centred, full_matrices=False)
     fiducial_sq = _squared_distance_from_axes(centred, axes).mean(axis=0)
@@ -55,7 +59,7 @@ def tre_from_covariance(covariance: ArrayLike, centre: ArrayLike, targets: Array
     cov = np.asarray(covariance, dtype=np.float64)
     where = as_points("targets", targets, min_count=1)
     operator = displacement_operator(where, np.asarray(centre, dtype=np.float64).reshape(3))
-    per_target = np.einsum("tij,jk,tik->t", operator, cov, operator)
+    per_target = (np.matmul(operator, cov) * operator).sum(axis=(1, 2))
     return np.asarray(np.sqrt(np.maximum(per_target, 0.0)), dtype=np.float64)
 
 

@@ -297,21 +297,39 @@ def error_table(report: Mapping[str, Any]) -> list[dict[str, Any]]:
 
 
 def residual_rows(report: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """Per-point rows: group, 1-based index, label, residual (mm), outlier flag."""
+    """Per-point rows: group, 1-based index, label, residual (mm), outlier flag.
+
+    Groups: ``landmark`` (final residuals: after the surface step when it ran), ``landmark_paired_point``
+    (the paired-point step's, listed only when a surface step followed) and ``surface``.
+    """
     rows: list[dict[str, Any]] = []
-    sr = report.get("surface_registration")
-    lm = report.get("landmark_registration")
-    labels = (lm or {}).get("labels") or []
-    final_lm = (sr or {}).get("landmark_residuals_mm") or (lm or {}).get("residuals_mm") or []
-    for i, r in enumerate(final_lm):
-        label = labels[i] if i < len(labels) else ""
-        rows.append({"group": "landmark", "index": i + 1, "label": label, "residual_mm": r, "outlier": False})
-    if sr:
-        outliers = set(sr.get("outlier_indices", []))
-        for i, r in enumerate(sr["residuals_mm"]):
+    sr = report.get("surface_registration") or {}
+    lm = report.get("landmark_registration") or {}
+    labels = lm.get("labels") or []
+
+    def add(
+        group: str, values: Sequence[float], outliers: set[int] | None = None, named: bool = True
+    ) -> None:
+        for i, r in enumerate(values):
+            label = labels[i] if named and i < len(labels) else ""
             rows.append(
-                {"group": "surface", "index": i + 1, "label": "", "residual_mm": r, "outlier": i in outliers}
+                {
+                    "group": group,
+                    "index": i + 1,
+                    "label": label,
+                    "residual_mm": r,
+                    "outlier": i in (outliers or set()),
+                }
             )
+
+    if sr.get("landmark_residuals_mm"):
+        add("landmark", sr["landmark_residuals_mm"])
+        if lm.get("residuals_mm"):
+            add("landmark_paired_point", lm["residuals_mm"])
+    elif lm.get("residuals_mm"):
+        add("landmark", lm["residuals_mm"])
+    if sr:
+        add("surface", sr["residuals_mm"], set(sr.get("outlier_indices", [])), named=False)
     return rows
 
 

@@ -42,7 +42,6 @@ def render_residual_png(report: Mapping[str, Any], *, tracker_noise_mm: float | 
         rms = float(np.sqrt(np.mean(landmark_res**2)))
         ax_l.axhline(rms, color="tab:blue", linestyle="--", linewidth=1, label=f"RMS {rms:.2f} mm")
         ax_l.set_title(f"Landmarks ({which})", fontsize=10)
-        ax_l.legend(loc="upper right", fontsize=8)
     else:
         ax_l.text(0.5, 0.5, "no landmarks", ha="center", va="center", transform=ax_l.transAxes)
     ax_l.set_ylabel("residual (mm)")
@@ -68,7 +67,7 @@ def render_residual_png(report: Mapping[str, Any], *, tracker_noise_mm: float | 
                 color="tab:green",
                 linestyle="--",
                 linewidth=1,
-                label=f"RMS {stats['rms']:.2f} mm",
+                label=f"RMS (all points) {stats['rms']:.2f} mm",
             )
         ax_s.set_title(
             f"Surface points: distance to the model ({sr.get('iterations', '?')} iterations, "
@@ -77,7 +76,7 @@ def render_residual_png(report: Mapping[str, Any], *, tracker_noise_mm: float | 
         )
     else:
         ax_s.text(0.5, 0.5, "no surface points", ha="center", va="center", transform=ax_s.transAxes)
-    for ax in (ax_l, ax_s):
+    for ax, values in ((ax_l, landmark_res), (ax_s, surface_res)):
         if noise is not None:
             ax.axhline(
                 float(noise),
@@ -86,13 +85,14 @@ def render_residual_png(report: Mapping[str, Any], *, tracker_noise_mm: float | 
                 linewidth=1.2,
                 label=f"tracker noise {float(noise):.2f} mm",
             )
-        ax.set_ylim(bottom=0)
+        top = max([float(values.max()) if values.size else 0.0, float(noise or 0.0), 0.1])
+        ax.set_ylim(0, 1.35 * top)  # headroom for the legend
         ax.grid(axis="y", alpha=0.3)
     ax_s.set_xlabel("point number")
     ax_s.set_ylabel("distance (mm)")
-    ax_s.legend(loc="upper right", fontsize=8)
-    if landmark_res.size:
-        ax_l.legend(loc="upper right", fontsize=8)
+    for ax in (ax_l, ax_s):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper right", fontsize=8)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()

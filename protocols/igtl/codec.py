@@ -7,6 +7,7 @@ Sans-I/O: values to bytes (:func:`encode_message`) and bytes to values (:class:`
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 import struct
@@ -111,6 +112,16 @@ class IgtlConnectionError(IgtlError, ConnectionError):
 # Bodies
 
 
+def _utf8(text: str, what: str) -> bytes:
+    """``text`` as UTF-8; :class:`IgtlError` for text that has no UTF-8 form (lone surrogates)."""
+    if not isinstance(text, str):
+        raise IgtlError(f"{what} must be str, got {type(text).__name__}")
+    try:
+        return text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise IgtlError(f"{what} {text!r} cannot be encoded as UTF-8 ({exc.reason})") from None
+
+
 def _check_finite(values: np.ndarray, what: str) -> None:
     if not np.all(np.isfinite(values)):
         raise IgtlError(f"{what} must be finite numbers (no NaN or infinity)")
@@ -162,7 +173,8 @@ class StatusBody:
             raise IgtlError(f"STATUS code {self.code} is outside 0..65535")
         if not -(2**63) <= self.subcode < 2**63:
             raise IgtlError(f"STATUS subcode {self.subcode} does not fit in int64")
-        if len(self.error_name.encode("utf-8")) > 20:
+        _utf8(self.text, "STATUS text")
+        if len(_utf8(self.error_name, "STATUS error name")) > 20:
             raise IgtlError(f"STATUS error name {self.error_name!r} is longer than 20 bytes")
         if "\x00" in self.text or "\x00" in self.error_name:
             raise IgtlError("STATUS text and error name must not contain NUL characters")
@@ -210,7 +222,7 @@ class PointElement:
             (self.group, 32, "group"),
             (self.owner, 20, "owner"),
         ):
-            if len(text.encode("utf-8")) > size or "\x00" in text:
+            if len(_utf8(text, f"POINT {what}")) > size or "\x00" in text:
                 raise IgtlError(f"POINT {what} {text!r} is longer than {size} bytes or contains NUL")
         object.__setattr__(self, "position", position)
         object.__setattr__(self, "rgba", rgba)
@@ -241,7 +253,7 @@ class PolyDataAttribute:
     def __post_init__(self) -> None:
         if self.type & 0x0F > 0x04 or self.type & 0xF0 not in (0x00, 0x10):
             raise IgtlError(f"POLYDATA attribute {self.name!r}: unknown type code {self.type:#04x}")
-        if not self.name or "\x00" in self.name:
+        if not _utf8(self.name, "POLYDATA attribute name") or "\x00" in self.name:
             raise IgtlError("POLYDATA attribute name must be non-empty and contain no NUL")
         data = _readonly_float_array(self.data, None, f"POLYDATA attribute {self.name!r}")
         if data.ndim == 1:
@@ -271,15 +283,30 @@ Cells = tuple[tuple[int, ...], ...]
 
 
 def _as_cells(cells: Any, npoints: int, what: str) -> Cells:
+    """Cells as tuples of int point indices, checked against ``npoints``.
+
+    Accepts any iterable of index sequences, or an (ncells, k) integer array (fast path for meshes).
+    """
+    if isinstance(cells, np.ndarray) and cells.ndim == 2 and cells.dtype.kind in "iu":
+        if cells.size and (cells.min() < 0 or cells.max() >= npoints):
+            raise IgtlError(f"POLYDATA {what}: point index out of range 0..{npoints - 1}")
+        if cells.shape[0] and cells.shape[1] == 0:
+            raise IgtlError(f"POLYDATA {what}: empty cell")
+        return tuple(map(tuple, cells.tolist()))
     try:
-        result = tuple(tuple(int(i) for i in cell) for cell in cells)
+        result = tuple(map(tuple, cells))
+        flat = np.fromiter(itertools.chain.from_iterable(result), dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise IgtlError(f"POLYDATA {what}: cells must be sequences of point indices ({exc})") from None
-    for cell in result:
-        if not cell:
-            raise IgtlError(f"POLYDATA {what}: empty cell")
-        if min(cell) < 0 or max(cell) >= npoints:
+    if not all(result):
+        raise IgtlError(f"POLYDATA {what}: empty cell")
+    if flat.size:
+        if not np.array_equal(flat, np.round(flat)):
+            raise IgtlError(f"POLYDATA {what}: point indices must be integers")
+        if flat.min() < 0 or flat.max() >= npoints:
             raise IgtlError(f"POLYDATA {what}: point index out of range 0..{npoints - 1}")
+        if not all(type(i) is int for cell in result for i in cell):
+            result = tuple(tuple(int(i) for i in cell) for cell in result)
     return result
 
 
@@ -310,6 +337,32 @@ class PolyDataBody:
             raise IgtlError("POLYDATA attributes must be PolyDataAttribute values")
         object.__setattr__(self, "attributes", attributes)
 
+    @classmethod
+    def _trusted(
+        cls,
+        points: np.ndarray,
+        vertices: Cells,
+        lines: Cells,
+        polygons: Cells,
+        strips: Cells,
+        attributes: tuple[PolyDataAttribute, ...],
+    ) -> PolyDataBody:
+        """Construct from parts the decoder has already validated (skips the per-cell checks)."""
+        body = object.__new__(cls)
+        points = np.array(points, dtype=np.float64)
+        _check_finite(points, "POLYDATA points")
+        points.setflags(write=False)
+        for name, value in (
+            ("points", points),
+            ("vertices", vertices),
+            ("lines", lines),
+            ("polygons", polygons),
+            ("strips", strips),
+            ("attributes", attributes),
+        ):
+            object.__setattr__(body, name, value)
+        return body
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, PolyDataBody):
             return NotImplemented
@@ -337,7 +390,7 @@ class CommandBody:
     def __post_init__(self) -> None:
         if not 0 <= self.command_id <= 0xFFFFFFFF:
             raise IgtlError(f"COMMAND id {self.command_id} does not fit in uint32")
-        if len(self.name.encode("utf-8")) > 128 or "\x00" in self.name:
+        if len(_utf8(self.name, "COMMAND name")) > 128 or "\x00" in self.name:
             raise IgtlError(f"COMMAND name {self.name!r} is longer than 128 bytes or contains NUL")
         _encode_text(self.text, self.encoding, "COMMAND")
 
@@ -397,8 +450,9 @@ class Message:
             raise IgtlError(f"message type {self.type!r} must be 1..12 characters")
         if not all(0x20 < ord(c) < 0x7F for c in self.type):
             raise IgtlError(f"message type {self.type!r} must be printable ASCII without spaces")
-        if not isinstance(self.device_name, str) or "\x00" in self.device_name:
-            raise IgtlError(f"device name {self.device_name!r} must be a string without NUL")
+        _utf8(self.device_name, "device name")
+        if "\x00" in self.device_name:
+            raise IgtlError(f"device name {self.device_name!r} must not contain NUL")
         expected = _expected_body_types(self.type)
         if not isinstance(self.body, expected):
             names = " or ".join(t.__name__ for t in expected)
@@ -415,6 +469,8 @@ class Message:
         for key, value in metadata.items():
             if not isinstance(key, str) or not isinstance(value, str) or not key:
                 raise IgtlError(f"metadata must map non-empty str keys to str values, got {key!r}: {value!r}")
+            _utf8(key, "metadata key")
+            _utf8(value, "metadata value")
         object.__setattr__(self, "metadata", metadata)
 
 
@@ -493,7 +549,12 @@ def _fixed(text: str, size: int) -> bytes:
 
 
 def _unfixed(data: bytes) -> str:
-    return data.split(b"\x00", 1)[0].decode("utf-8", errors="replace")
+    """A NUL-padded fixed-size field as text; undecodable bytes become U+FFFD, trimmed to fit the field."""
+    raw = data.split(b"\x00", 1)[0]
+    text = raw.decode("utf-8", errors="replace")
+    while len(text.encode("utf-8")) > len(data):
+        text = text[:-1]
+    return text
 
 
 def best_text_encoding(text: str) -> int:
@@ -628,7 +689,18 @@ def _decode_point(content: bytes) -> PointBody:
 def _decode_cells(content: bytes, offset: int, count: int, size: int, npoints: int, what: str) -> Cells:
     if size % 4:
         raise IgtlError(f"POLYDATA {what}: size {size} is not a multiple of 4")
-    flat = np.frombuffer(content, dtype=">u4", count=size // 4, offset=offset).tolist()
+    array = np.frombuffer(content, dtype=">u4", count=size // 4, offset=offset)
+    # Fast path: every cell has the same length (triangle meshes, vertex clouds).
+    first = int(array[0]) if array.size else 0
+    if first and array.size % (first + 1) == 0:
+        table = array.reshape(-1, first + 1)
+        if np.all(table[:, 0] == first):
+            if table.shape[0] != count:
+                raise IgtlError(f"POLYDATA {what}: header says {count} cells, array holds {table.shape[0]}")
+            if table[:, 1:].max() >= npoints:
+                raise IgtlError(f"POLYDATA {what}: point index out of range")
+            return tuple(map(tuple, table[:, 1:].tolist()))
+    flat = array.tolist()
     cells: list[tuple[int, ...]] = []
     i = 0
     while i < len(flat):
@@ -640,9 +712,8 @@ def _decode_cells(content: bytes, offset: int, count: int, size: int, npoints: i
         i += n + 1
     if len(cells) != count:
         raise IgtlError(f"POLYDATA {what}: header says {count} cells, array holds {len(cells)}")
-    for cell in cells:
-        if max(cell) >= npoints:
-            raise IgtlError(f"POLYDATA {what}: point index out of range")
+    if cells and max(max(cell) for cell in cells) >= npoints:
+        raise IgtlError(f"POLYDATA {what}: point index out of range")
     return tuple(cells)
 
 
@@ -665,14 +736,14 @@ def _decode_polydata(content: bytes) -> PolyDataBody:
     headers = [_ATTRIBUTE_HEADER.unpack_from(content, offset + i * 6) for i in range(nattributes)]
     offset += nattributes * _ATTRIBUTE_HEADER.size
     names = []
+    names_start = offset
     for _ in range(nattributes):
         end = content.find(b"\x00", offset)
         if end < 0:
             raise IgtlError("POLYDATA attribute name has no NUL terminator")
         names.append(content[offset:end].decode("utf-8", errors="replace"))
         offset = end + 1
-    name_bytes = sum(len(n.encode("utf-8")) + 1 for n in names)
-    if name_bytes % 2:
+    if (offset - names_start) % 2:
         offset += 1
     attributes = []
     for (type_code, ncomp, n), name in zip(headers, names, strict=True):
@@ -685,7 +756,7 @@ def _decode_polydata(content: bytes) -> PolyDataBody:
     if offset != len(content):
         raise IgtlError(f"POLYDATA has {len(content) - offset} unexplained trailing bytes")
     vertices, lines, polygons, strips = cell_lists
-    return PolyDataBody(points, vertices, lines, polygons, strips, tuple(attributes))
+    return PolyDataBody._trusted(points, vertices, lines, polygons, strips, tuple(attributes))
 
 
 def _decode_command(content: bytes) -> CommandBody:
@@ -936,7 +1007,7 @@ class MessageDecoder:
                         break
                     try:
                         header = decode_header(
-                            memoryview(buffer)[position : position + HEADER_SIZE], self.max_body_size
+                            bytes(buffer[position : position + HEADER_SIZE]), self.max_body_size
                         )
                     except IgtlError as exc:
                         self.error = exc

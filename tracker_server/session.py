@@ -148,6 +148,8 @@ class NdiSession:
         self._handles: dict[int, ToolConfig] = {}
         self._timeout = config.device.reply_timeout_s
         self._opened = False
+        self._reply_end_utc = 0.0
+        self._reply_end_perf = 0.0
         self.state = "idle"
         self.last_error = ""
         self.frames_published = 0
@@ -242,6 +244,9 @@ class NdiSession:
                 continue
             frames = self._framer.feed(data)
             if frames:
+                # Acquisition time of a tracking reply = when its last byte arrived (wall clock, UTC).
+                self._reply_end_utc = self._clock()
+                self._reply_end_perf = time.perf_counter()
                 if len(frames) > 1 or self._framer.pending:
                     logger.debug("%s: %d extra bytes after the reply discarded", what, self._framer.pending)
                     self._framer.clear()
@@ -364,7 +369,8 @@ class NdiSession:
             raise SessionError(f"TX: expected a text reply, got {reply!r}")
         return parse_tx(reply.text)
 
-    def frame_from_reply(self, reply: TrackingReply, reply_end_perf: float) -> TrackerFrame:
+    def frame_from_reply(self, reply: TrackingReply) -> TrackerFrame:
+        """Map handles to configured tools; stamped with the arrival time of the reply's last byte."""
         samples = []
         frame = 0
         for handle, tool in self._handles.items():
@@ -383,7 +389,9 @@ class NdiSession:
                     entry.port_status if entry is not None else 0,
                 )
             )
-        return TrackerFrame(frame, tuple(samples), reply.system_status, self._clock(), reply_end_perf)
+        return TrackerFrame(
+            frame, tuple(samples), reply.system_status, self._reply_end_utc, self._reply_end_perf
+        )
 
     def track(self) -> None:
         """Poll at twice the device rate and hand on each new frame number once."""
@@ -405,8 +413,7 @@ class NdiSession:
                 self._framer.clear()
                 self._transport.discard_input()
                 continue
-            reply_end = time.perf_counter()
-            tracker_frame = self.frame_from_reply(reply, reply_end)
+            tracker_frame = self.frame_from_reply(reply)
             if tracker_frame.frame != last_frame or not any(t.frame for t in tracker_frame.tools):
                 last_frame = tracker_frame.frame
                 self.frames_published += 1

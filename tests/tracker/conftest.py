@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import os
+import socket
 import struct
+import subprocess
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pytest
@@ -147,3 +151,131 @@ class ScriptedNdiPeer:
             reply = TrackingReply(tuple(tools), 0)
             return encode_tx(reply) if name == "TX" else encode_bx(reply)
         return frame_reply("OKAY")
+
+
+# ------------------------------------------------------------------ real processes
+
+
+VENV_BIN = ROOT / ".venv" / "bin"
+SIM_CONFIG = ROOT / "configs" / "sim.yaml"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for_port(port: int, timeout_s: float = 10.0, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"process exited with {proc.returncode} before listening on {port}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout_s} s")
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+class SimProcess:
+    """``vicra-sim`` as a subprocess with its JSON-lines control interface."""
+
+    def __init__(
+        self,
+        *,
+        tcp_port: int | None = None,
+        rate_hz: float = 50,
+        control_port: int | None = None,
+        extra: Sequence[str] = (),
+    ) -> None:
+        self.control_port = control_port or _free_port()
+        self.tcp_port = tcp_port
+        command = [str(VENV_BIN / "vicra-sim")]
+        command += ["--tcp", f"127.0.0.1:{tcp_port}"] if tcp_port else ["--pty"]
+        command += [
+            "--control",
+            f"127.0.0.1:{self.control_port}",
+            "--rate-hz",
+            str(rate_hz),
+            "--seed",
+            "1",
+            *extra,
+        ]
+        self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+        self.pty = ""
+        if tcp_port is None:
+            assert self.proc.stdout is not None
+            self.pty = self.proc.stdout.readline().strip()
+            if not self.pty.startswith("/dev/"):
+                stop_process(self.proc)
+                raise RuntimeError(f"vicra-sim printed {self.pty!r} instead of a pty path")
+        else:
+            wait_for_port(tcp_port, proc=self.proc)
+        wait_for_port(self.control_port, proc=self.proc)
+        self._sock = socket.create_connection(("127.0.0.1", self.control_port), timeout=5)
+        self._file = self._sock.makefile("rw")
+
+    @property
+    def url(self) -> str:
+        return f"socket://127.0.0.1:{self.tcp_port}" if self.tcp_port else f"serial://{self.pty}?baud=115200"
+
+    def control(self, **request: object) -> dict:
+        self._file.write(json.dumps(request) + "\n")
+        self._file.flush()
+        reply = json.loads(self._file.readline())
+        if not reply.get("ok"):
+            raise RuntimeError(f"vicra-sim refused {request}: {reply}")
+        return reply
+
+    def close(self) -> None:
+        try:
+            self._file.close()
+            self._sock.close()
+        except OSError:
+            pass
+        stop_process(self.proc)
+
+
+class TrackerServerProcess:
+    def __init__(self, device_url: str, config: Path = SIM_CONFIG, extra: Sequence[str] = ()) -> None:
+        self.port = _free_port()
+        command = [
+            str(VENV_BIN / "tracker-server"),
+            "--config",
+            str(config),
+            "--device",
+            device_url,
+            "--port",
+            str(self.port),
+            *extra,
+        ]
+        self.log = open(os.devnull, "w")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            command, stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.PIPE, text=True
+        )
+        wait_for_port(self.port, proc=self.proc)
+
+    def close(self) -> str:
+        stop_process(self.proc)
+        self.log.close()
+        assert self.proc.stderr is not None
+        return self.proc.stderr.read()
+
+
+@pytest.fixture
+def sim_pty() -> Iterator[SimProcess]:
+    sim = SimProcess(rate_hz=50)
+    yield sim
+    sim.close()

@@ -32,7 +32,7 @@ def test_serial_set_up_sequence_is_byte_exact(rom_dir: Path) -> None:
     peer = ScriptedNdiPeer(config.device.url, main_types=[2, 1])
     session = NdiSession(config, peer, on_frame=lambda f: None)
     session.connect()
-    frame = session.frame_from_reply(session.poll(), 0.0)
+    frame = session.frame_from_reply(session.poll())
     session.shutdown()
 
     stylus = (rom_dir / "stylus.rom").read_bytes()
@@ -109,7 +109,7 @@ def test_tcp_sequence_has_no_break_or_comm_and_tx_selectable(rom_dir: Path) -> N
     peer._after_break = True  # a Vega answers INIT straight away
     session = NdiSession(config, peer, on_frame=lambda f: None)
     session.connect()
-    frame = session.frame_from_reply(session.poll(), 0.0)
+    frame = session.frame_from_reply(session.poll())
     session.shutdown()
     names = [line.split(b":")[0] for line in peer.written]
     assert names[0] == b"INIT"

@@ -1,0 +1,354 @@
+"""End to end: ``vicra-sim`` subprocess -> ``tracker-server`` subprocess -> the C++ reference receiver.
+
+Real processes, real pty / TCP links, the reference OpenIGTLink library checking every CRC.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import random
+import re
+import socket
+import struct
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import SimProcess, TrackerServerProcess, _free_port, stop_process
+
+from protocols.igtl.client import IgtlClient
+from protocols.igtl.codec import Message, TransformBody, encode_message, transform_message
+from protocols.igtl.commands import build_command_message, parse_command_reply
+
+pytestmark = pytest.mark.timeout(60)
+
+NAMES = ("StylusToTracker", "ReferenceToTracker", "StylusToReference", "StylusTipToReference")
+RATE_HZ = 20  # configs/sim.yaml rate_hz: the driver polls at twice the configured rate
+LINE = re.compile(
+    r'^#\d+ type=(?P<type>\S+) device="(?P<device>[^"]*)" ts=(?P<sec>\d+)\.(?P<nsec>\d+) hv=(?P<hv>\d) '
+    r"body=\d+ crc=(?P<crc>\S+) lib=(?P<lib>\S+)(?: lat_us=\S+)?(?: m34=(?P<m34>\S+))?"
+)
+
+
+class Received:
+    def __init__(self, stdout: str) -> None:
+        self.lines = [m.groupdict() for m in map(LINE.match, stdout.splitlines()) if m]
+        self.summary = next((line for line in stdout.splitlines() if line.startswith("SUMMARY")), "")
+
+    def transforms(self, name: str) -> list[dict]:
+        return [line for line in self.lines if line["type"] == "TRANSFORM" and line["device"] == name]
+
+    def matrices(self, name: str) -> np.ndarray:
+        out = []
+        for line in self.transforms(name):
+            m = np.eye(4)
+            m[:3, :4] = np.array([float(v) for v in line["m34"].split(",")]).reshape(3, 4)
+            out.append(m)
+        return np.array(out)
+
+    @staticmethod
+    def stamp(line: dict) -> float:
+        return int(line["sec"]) + int(line["nsec"]) * 1e-9
+
+
+def recv_count(peers: Path, port: int, *args: str, timeout: float = 20) -> tuple[int, Received]:
+    result = subprocess.run(
+        [str(peers / "igtl_recv_count"), "127.0.0.1", str(port), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    return result.returncode, Received(result.stdout)
+
+
+def wait_streaming(peers: Path, port: int, name: str = "StylusToTracker", timeout_s: float = 15) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        _, got = recv_count(peers, port, "0", "--duration-s", "0.3")
+        if got.transforms(name):
+            return
+    raise TimeoutError(f"no {name} from tracker-server within {timeout_s} s")
+
+
+class StreamWatcher:
+    """An IgtlClient (v2 hello, like Slicer) on its own thread, recording every message with arrival time."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.messages: list[tuple[float, Message]] = []
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._stop: asyncio.Event | None = None
+        self.client: IgtlClient | None = None
+        self._ids = itertools.count(1)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        assert self._ready.wait(10)
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._loop.run_until_complete(self._main())
+
+    async def _main(self) -> None:
+        self._stop = asyncio.Event()
+        self.client = IgtlClient("127.0.0.1", self.port, on_message=self._record, send_v2_hello=True)
+        await self.client.start()
+        await self.client.wait_connected(10)
+        self._ready.set()
+        await self._stop.wait()
+        await self.client.close()
+
+    def _record(self, msg: Message) -> None:
+        self.messages.append((time.monotonic(), msg))
+
+    def valid_since(self, since: float, name: str = "StylusToTracker") -> list[Message]:
+        return [
+            m
+            for t, m in list(self.messages)
+            if t >= since
+            and m.type == "TRANSFORM"
+            and m.device_name == name
+            and m.metadata.get("TransformValid") == "1"
+        ]
+
+    def any_since(self, since: float, name: str) -> list[Message]:
+        return [
+            m
+            for t, m in list(self.messages)
+            if t >= since and m.type == "TRANSFORM" and m.device_name == name
+        ]
+
+    def wait_valid(self, since: float, timeout_s: float, name: str = "StylusToTracker") -> float:
+        """Seconds from ``since`` until a valid ``name`` arrived."""
+        deadline = since + timeout_s
+        while time.monotonic() < deadline:
+            for t, m in list(self.messages):
+                if (
+                    t >= since
+                    and m.type == "TRANSFORM"
+                    and m.device_name == name
+                    and m.metadata.get("TransformValid") == "1"
+                ):
+                    return t - since
+            time.sleep(0.02)
+        raise TimeoutError(f"no valid {name} within {timeout_s} s")
+
+    def command(self, name: str) -> dict[str, str]:
+        """Run a command through this client; returns the reply metadata plus ``ok``."""
+        assert self.client is not None
+        request = build_command_message(name, None, next(self._ids))
+        future = asyncio.run_coroutine_threadsafe(self.client.request(request, 5), self._loop)
+        _, result = parse_command_reply(future.result(10))
+        return {**result.metadata, "ok": str(result.ok)}
+
+    @property
+    def connections(self) -> int:
+        assert self.client is not None
+        return self.client.connections
+
+    def close(self) -> None:
+        if self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10)
+
+
+@pytest.fixture(scope="module")
+def stack() -> Iterator[tuple[SimProcess, TrackerServerProcess]]:
+    sim = SimProcess(rate_hz=RATE_HZ)
+    server = TrackerServerProcess(sim.url)
+    yield sim, server
+    log = server.close()
+    sim.close()
+    assert "Traceback" not in log, log
+
+
+def _ground_truth(sim: SimProcess) -> dict[str, np.ndarray]:
+    truth = sim.control(cmd="ground_truth")
+    out = {f"{name}ToTracker": np.array(tool["ToTracker"]) for name, tool in truth["tools"].items()}
+    out["StylusTipToStylus"] = np.array(truth["StylusTipToStylus"])
+    return out
+
+
+def test_cpp_receiver_gets_every_frame_for_every_name_matching_ground_truth(igtl_peers: Path, stack) -> None:
+    sim, server = stack
+    wait_streaming(igtl_peers, server.port)
+    code, got = recv_count(igtl_peers, server.port, "0", "--duration-s", "3")
+    assert code == 0, got.summary
+    assert "crc_fail=0" in got.summary
+    assert all(line["crc"] == "ok" and line["lib"] == "ok" for line in got.lines)
+    truth = _ground_truth(sim)
+    for name in NAMES:
+        lines = got.transforms(name)
+        assert lines, name
+        span = Received.stamp(lines[-1]) - Received.stamp(lines[0])
+        expected = span * RATE_HZ + 1
+        assert len(lines) >= 0.95 * expected, (name, len(lines), expected)
+        assert len(lines) >= 0.95 * 2.5 * RATE_HZ, (name, len(lines))
+        assert all(line["hv"] == "1" for line in lines)  # the C++ 1.11 receiver never sends v2
+    # Tracker noise is 0.25 mm RMS; the mean over ~150 frames is far tighter than 0.2 mm.
+    reference, stylus, tip = truth["ReferenceToTracker"], truth["StylusToTracker"], truth["StylusTipToStylus"]
+    expected_poses = {
+        "StylusToTracker": stylus,
+        "ReferenceToTracker": reference,
+        "StylusToReference": np.linalg.inv(reference) @ stylus,
+        "StylusTipToReference": np.linalg.inv(reference) @ stylus @ tip,
+    }
+    for name, pose in expected_poses.items():
+        measured = got.matrices(name)
+        mean = measured.mean(axis=0)
+        np.testing.assert_allclose(mean[:3, 3], pose[:3, 3], atol=0.2, err_msg=name)
+        np.testing.assert_allclose(mean[:3, :3], pose[:3, :3], atol=2e-3, err_msg=name)
+        # individual frames stay within the noise
+        assert np.abs(measured[:, :3, 3] - pose[:3, 3]).max() < 2.0, name
+
+
+def test_v2_client_sees_status_metadata(stack) -> None:
+    _, server = stack
+    watcher = StreamWatcher(server.port)
+    try:
+        started = time.monotonic()
+        watcher.wait_valid(started, 5)
+        time.sleep(0.3)
+        v2 = [m for _, m in watcher.messages if m.type == "TRANSFORM" and m.header_version == 2]
+        assert {m.device_name for m in v2} == set(NAMES)
+        for m in v2:
+            assert m.metadata["TransformStatus"] == "OK"
+            assert m.metadata["TransformValid"] == "1"
+            assert isinstance(m.body, TransformBody)
+        # Acquisition time in UTC: within a second of now.
+        assert abs(v2[-1].timestamp - time.time()) < 1.0
+    finally:
+        watcher.close()
+
+
+def test_hidden_tool_is_never_sent_as_valid_and_returns(stack) -> None:
+    sim, server = stack
+    watcher = StreamWatcher(server.port)
+    try:
+        watcher.wait_valid(time.monotonic(), 5)
+        sim.control(cmd="hide", tool="Stylus")
+        hidden_at = time.monotonic()
+        time.sleep(0.6)
+        settled = hidden_at + 0.2  # frames already in flight when the tool was hidden
+        for name in ("StylusToTracker", "StylusToReference", "StylusTipToReference"):
+            assert watcher.any_since(settled, name) == [], name
+        assert watcher.valid_since(settled, "ReferenceToTracker"), "the other tool keeps streaming"
+        sim.control(cmd="show", tool="Stylus")
+        assert watcher.wait_valid(time.monotonic(), 3, "StylusTipToReference") < 3
+        assert watcher.connections == 1
+    finally:
+        watcher.close()
+
+
+@pytest.mark.parametrize("kind", ["garbage", "bad_crc", "stall", "reset", "disconnect"])
+def test_pty_faults_recover_without_dropping_clients(stack, kind: str) -> None:
+    sim, server = stack
+    watcher = StreamWatcher(server.port)
+    try:
+        watcher.wait_valid(time.monotonic(), 5)
+        before = int(watcher.command("GetStatus")["reconnects"])
+        duration = 0.5
+        sim.control(cmd="fault", kind=kind, duration_s=duration)
+        fault_start = time.monotonic()
+        fault_end = fault_start + duration
+        time.sleep(duration)
+        recovered = watcher.wait_valid(fault_end, 3.0)
+        assert recovered < 3.0
+        assert watcher.connections == 1
+        assert server.proc.poll() is None
+        status = watcher.command("GetStatus")
+        assert status["state"] == "tracking"
+        if kind in ("stall", "disconnect", "reset"):
+            # The fault really interrupted the session, which then recovered by itself.
+            assert int(status["reconnects"]) > before, status
+    finally:
+        watcher.close()
+
+
+def test_simulator_restart_over_tcp_resumes_stream(igtl_peers: Path) -> None:
+    tcp_port = _free_port()
+    sim = SimProcess(tcp_port=tcp_port, rate_hz=RATE_HZ)
+    server = TrackerServerProcess(sim.url)
+    watcher = None
+    try:
+        watcher = StreamWatcher(server.port)
+        watcher.wait_valid(time.monotonic(), 10)
+        stop_process(sim.proc)
+        sim.close()
+        time.sleep(0.5)
+        sim = SimProcess(tcp_port=tcp_port, rate_hz=RATE_HZ)
+        restarted = time.monotonic()
+        assert watcher.wait_valid(restarted, 3.0) < 3.0
+        assert watcher.connections == 1
+    finally:
+        if watcher is not None:
+            watcher.close()
+        log = server.close()
+        sim.close()
+    assert "reconnecting" in log
+
+
+def _evil_clients(port: int) -> None:
+    """Random bytes, a bad CRC, a 2 GiB declared body, slow-loris, disconnect mid-message."""
+    good = encode_message(transform_message("EvilToTracker", np.eye(4), header_version=1))
+    bad_crc = good[:50] + bytes(8) + good[58:]
+    huge = bytearray(good[:58])
+    struct.pack_into(">Q", huge, 42, 2 * 1024**3)
+    rng = random.Random(7)
+    payloads = [
+        bytes(rng.getrandbits(8) for _ in range(4096)),
+        bad_crc * 3,
+        bytes(huge) + b"x" * 100,
+        good[:70],
+    ]
+    sockets = []
+    for payload in payloads:
+        s = socket.create_connection(("127.0.0.1", port), timeout=2)
+        with contextlib.suppress(OSError):
+            s.sendall(payload)
+        sockets.append(s)
+    loris = socket.create_connection(("127.0.0.1", port), timeout=2)
+    try:
+        for byte in good[:30]:
+            loris.send(bytes([byte]))
+            time.sleep(0.05)
+    except OSError:
+        pass
+    for s in [*sockets, loris]:
+        s.close()
+
+
+def test_hostile_clients_do_not_stop_the_stream(igtl_peers: Path, stack) -> None:
+    _, server = stack
+    wait_streaming(igtl_peers, server.port)
+    receiver = subprocess.Popen(
+        [
+            str(igtl_peers / "igtl_recv_count"),
+            "127.0.0.1",
+            str(server.port),
+            "0",
+            "--duration-s",
+            "3",
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(0.3)
+        _evil_clients(server.port)
+        out, _ = receiver.communicate(timeout=15)
+    finally:
+        stop_process(receiver)
+    summary = Received(out).summary
+    assert receiver.returncode == 0, summary
+    received = int(re.search(r"received=(\d+)", summary).group(1))
+    assert received >= 0.9 * 3 * RATE_HZ * len(NAMES), summary
+    assert "crc_fail=0" in summary
+    assert server.proc.poll() is None

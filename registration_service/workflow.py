@@ -314,19 +314,22 @@ class Workflow:
     async def _still_point(self) -> StillPoint:
         """Wait (up to the collection timeout) for a still window of the stylus tip."""
         settings = self.config.collection
-        deadline = self.clock() + settings.timeout_s
+        started = self.clock()
+        deadline = started + settings.timeout_s
         while True:
             self._require_collectable()
+            # Only frames that arrived after the request: the stylus may just have been moved onto the point.
             samples = [
                 TipSample(p.arrival, self._tip(p.matrix))
                 for p in self.poses.valid_history(self.state.pointer)
+                if p.arrival >= started
             ]
             try:
                 return still_window_average(samples, self.clock(), settings)
             except CollectionRefused as exc:
                 if self.clock() >= deadline:
                     raise CommandFailed(f"point not collected: {exc}") from None
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(0.02)
 
     def _point_record(self, kind: str, point: StillPoint, **extra: Any) -> dict[str, Any]:
         return {

@@ -3,7 +3,9 @@ stylus poses fed into its PoseBook the way the tracker subscriber feeds them."""
 
 from __future__ import annotations
 
+import asyncio
 import time
+from collections.abc import AsyncIterator, Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -32,12 +34,21 @@ TRUE_REFERENCE_TO_RAS = rigid((10.0, -20.0, 35.0), (40.0, -25.0, 110.0))
 
 
 class Stylus:
-    """Feeds StylusToReference (and ReferenceToTracker) frames at 20 Hz with tracker-like noise."""
+    """Feeds StylusToReference and ReferenceToTracker frames at 100 Hz in real time, as the tracker
+    subscriber does: the tip rests where it is put (with noise), moves with ``velocity``, or hides."""
 
     def __init__(self, book: PoseBook, seed: int = 3) -> None:
         self.book = book
         self.rng = np.random.default_rng(seed)
         self.orientation = Rotation.from_rotvec(np.radians([20.0, 10.0, 0.0])).as_matrix()
+        self.tip = np.zeros(3)
+        self.noise_mm = 0.1
+        self.velocity = np.zeros(3)
+        self.status = "OK"
+        self.valid = True
+        self.visible = True
+        self.pivot_about: np.ndarray | None = None
+        self.frames = 0
 
     def pose_for_tip(self, tip_in_reference: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
         r = self.orientation if rotation is None else rotation
@@ -46,30 +57,35 @@ class Stylus:
         pose[:3, 3] = tip_in_reference - r @ TIP
         return pose
 
-    def hold_at_model_point(
-        self, ras_point: np.ndarray, frames: int = 20, noise_mm: float = 0.1
-    ) -> np.ndarray:
-        """The stylus tip rests on a model point (RAS) for the last ``frames`` frames; returns the tip (reference)."""
-        tip = (np.linalg.inv(TRUE_REFERENCE_TO_RAS) @ np.r_[ras_point, 1.0])[:3]
-        self.hold(tip, frames, noise_mm)
-        return tip
-
-    def hold(
-        self, tip: np.ndarray, frames: int = 20, noise_mm: float = 0.1, status: str = "OK", valid: bool = True
-    ) -> None:
+    def frame(self, dt: float) -> None:
+        if not self.visible:
+            return
+        self.tip = self.tip + self.velocity * dt
+        rotation = None
+        if self.pivot_about is not None:
+            rotation = Rotation.from_rotvec(np.radians(self.rng.uniform(-30, 30, 3))).as_matrix()
+            self.tip = self.pivot_about
+        noisy = self.tip + self.rng.normal(0.0, self.noise_mm / np.sqrt(3), 3)
         now = time.monotonic()
-        for i in range(frames):
-            arrival = now - (frames - 1 - i) * 0.05
-            pose = self.pose_for_tip(tip + self.rng.normal(0.0, noise_mm / np.sqrt(3), 3))
-            self.book.update(POINTER, pose, status, valid, arrival)
-            self.book.update(REFERENCE, rigid((0, 0, 0), (0, 0, -1000)), "OK", True, arrival)
+        self.book.update(POINTER, self.pose_for_tip(noisy, rotation), self.status, self.valid, now)
+        self.book.update(REFERENCE, rigid((0, 0, 0), (0, 0, -1000)), "OK", True, now)
+        self.frames += 1
 
-    def sweep(self, start: np.ndarray, end: np.ndarray, frames: int = 20) -> None:
-        now = time.monotonic()
-        for i, tip in enumerate(np.linspace(start, end, frames)):
-            arrival = now - (frames - 1 - i) * 0.05
-            self.book.update(POINTER, self.pose_for_tip(tip), "OK", True, arrival)
-            self.book.update(REFERENCE, np.eye(4), "OK", True, arrival)
+    async def run(self, period_s: float = 0.01) -> None:
+        while True:
+            self.frame(period_s)
+            await asyncio.sleep(period_s)
+
+    def place_at_model_point(self, ras_point: np.ndarray) -> np.ndarray:
+        """Rest the tip on a model point (RAS); returns the tip in the reference frame."""
+        self.velocity = np.zeros(3)
+        self.tip = (np.linalg.inv(TRUE_REFERENCE_TO_RAS) @ np.r_[ras_point, 1.0])[:3]
+        return self.tip
+
+    async def wait_frames(self, count: int) -> None:
+        target = self.frames + count
+        while self.frames < target:
+            await asyncio.sleep(0.005)
 
 
 @pytest.fixture(scope="session")
@@ -100,7 +116,7 @@ def config(tmp_path: Path) -> ServiceConfig:
 
 
 @pytest.fixture
-def workflow(config: ServiceConfig) -> Workflow:
+def workflow(config: ServiceConfig) -> Iterator[Workflow]:
     flow = Workflow(config, PoseBook(config.collection.pose_max_age_s))
     flow.open()
     yield flow
@@ -108,5 +124,10 @@ def workflow(config: ServiceConfig) -> Workflow:
 
 
 @pytest.fixture
-def stylus(workflow: Workflow) -> Stylus:
-    return Stylus(workflow.poses)
+async def stylus(workflow: Workflow) -> AsyncIterator[Stylus]:
+    feeder = Stylus(workflow.poses)
+    task = asyncio.get_running_loop().create_task(feeder.run())
+    await feeder.wait_frames(2)
+    yield feeder
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ from registration_service.poses import PoseBook
 from registration_service.session import JOURNAL_NAME
 from registration_service.workflow import Workflow
 
-from .conftest import POINTER, REFERENCE, TRUE_REFERENCE_TO_RAS, Stylus, spread_points
+from .conftest import TRUE_REFERENCE_TO_RAS, Stylus, spread_points
 
 
 async def run(workflow: Workflow, name: str, **attributes: Any) -> Reply:
@@ -38,11 +39,11 @@ def write_plan(path: Path, points: np.ndarray) -> Path:
 
 async def collect_all(workflow: Workflow, stylus: Stylus, planned: np.ndarray, surface: np.ndarray) -> None:
     for i, point in enumerate(planned, start=1):
-        stylus.hold_at_model_point(point)
+        stylus.place_at_model_point(point)
         reply = await run(workflow, "CollectLandmark", Index=i)
         assert reply.ok, reply.message
     for point in surface:
-        stylus.hold_at_model_point(point)
+        stylus.place_at_model_point(point)
         reply = await run(workflow, "CollectSurfacePoint")
         assert reply.ok, reply.message
 
@@ -102,7 +103,7 @@ async def test_resume_after_restart_and_reset_keeps_old_session(
     planned = spread_points(femur_vertices, 4)
     assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "p.csv", planned))).ok
     for i, point in enumerate(planned[:3], start=1):
-        stylus.hold_at_model_point(point)
+        stylus.place_at_model_point(point)
         assert (await run(workflow, "CollectLandmark", Index=i)).ok
     before = workflow.report()["points"]
     folder = workflow.session.folder if workflow.session else None
@@ -135,7 +136,7 @@ async def test_truncated_journal_resumes_everything_acknowledged(
     planned = spread_points(femur_vertices, 4)
     assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "p.csv", planned))).ok
     for i, point in enumerate(planned, start=1):
-        stylus.hold_at_model_point(point)
+        stylus.place_at_model_point(point)
         assert (await run(workflow, "CollectLandmark", Index=i)).ok
     assert workflow.session is not None
     path = workflow.session.folder / JOURNAL_NAME
@@ -232,22 +233,31 @@ async def test_collection_refused_while_invalid_or_moving(
     planned = spread_points(femur_vertices, 4)
     assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "p.csv", planned))).ok
     before = snapshot(workflow)
-    tip = stylus.hold_at_model_point(planned[0])
-    stylus.hold(tip, frames=1, status="OUT_OF_VIEW", valid=False)
+    stylus.place_at_model_point(planned[0])
+    stylus.status, stylus.valid = "OUT_OF_VIEW", False
+    await stylus.wait_frames(2)
     reply = await run(workflow, "CollectLandmark", Index=1)
     assert not reply.ok and "OUT_OF_VIEW" in reply.message
+    stylus.status, stylus.valid = "OK", True
+    await stylus.wait_frames(2)
 
-    stylus.sweep(tip, tip + np.array([30.0, 0, 0]))
+    stylus.velocity = np.array([50.0, 0.0, 0.0])  # 50 mm/s
     reply = await run(workflow, "CollectLandmark", Index=1)
     assert not reply.ok and "stylus moving" in reply.message
-    assert snapshot(workflow) == before
+    stylus.velocity = np.zeros(3)
 
-    stylus.hold(tip)
-    workflow.poses.max_age_s = 1e-3  # the last frame is already older than that: tool lost
+    stylus.visible = False
+    workflow.poses.max_age_s = 0.05
+    await asyncio.sleep(0.1)
     reply = await run(workflow, "CollectLandmark", Index=1)
     assert not reply.ok and "not updated" in reply.message
-    workflow.poses.max_age_s = 0.5
     assert snapshot(workflow) == before
+
+    stylus.visible = True
+    await stylus.wait_frames(2)
+    reply = await run(workflow, "CollectLandmark", Index=1)
+    assert reply.ok, reply.message
+    assert snapshot(workflow) != before
 
 
 async def test_delete_and_clear(
@@ -270,49 +280,59 @@ async def test_delete_and_clear(
 async def test_continuous_surface_sampling_keeps_spacing(workflow: Workflow, stylus: Stylus) -> None:
     start = await run(workflow, "StartSurfaceSampling", MinDistanceMm=10)
     assert start.ok, start.message
-    stylus.sweep(np.array([0.0, 0, 0]), np.array([100.0, 0, 0]), frames=200)
+    stylus.velocity = np.array([200.0, 0.0, 0.0])
+    await asyncio.sleep(0.5)  # about 100 mm of stroke
     stop = await run(workflow, "StopSurfaceSampling")
     assert stop.ok
     points = np.array([p.position for p in workflow.state.surface])
-    assert 9 <= len(points) <= 11
+    assert 6 <= len(points) <= 12, len(points)
     gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
     assert gaps.min() >= 10.0 - 1e-9
-    stylus.sweep(np.array([200.0, 0, 0]), np.array([300.0, 0, 0]), frames=50)
+    await asyncio.sleep(0.2)
     assert len(workflow.state.surface) == len(points)  # stopped means stopped
 
 
 async def test_pivot_calibration_recovers_tip(workflow: Workflow, stylus: Stylus) -> None:
-    import time
-
-    from scipy.spatial.transform import Rotation
-
-    pivot = np.array([5.0, -3.0, 20.0])
-    stylus.hold(pivot, frames=1)
     assert (await run(workflow, "StartPivotCalibration")).ok
-    before = workflow.state.tip_calibration.copy() if workflow.state.tip_calibration is not None else None
-    rng = np.random.default_rng(5)
-    now = time.monotonic()
-    for k in range(120):
-        rotation = Rotation.from_rotvec(np.radians(rng.uniform(-30, 30, 3))).as_matrix()
-        pose = stylus.pose_for_tip(pivot, rotation)
-        pose[:3, 3] += rng.normal(0, 0.05, 3)
-        workflow.poses.update(POINTER, pose, "OK", True, now - (120 - k) * 0.01)
-        workflow.poses.update(REFERENCE, np.eye(4), "OK", True, now - (120 - k) * 0.01)
+    stylus.noise_mm = 0.05
+    stylus.pivot_about = np.array([5.0, -3.0, 20.0])
+    await stylus.wait_frames(60)
     reply = await run(workflow, "StopPivotCalibration")
     assert reply.ok, reply.message
-    assert workflow.state.tip_calibration is not None and before is not None
+    assert workflow.state.tip_calibration is not None
     np.testing.assert_allclose(workflow.state.tip_calibration[:3, 3], [0, 0, -160], atol=0.5)
     assert workflow.state.tip_calibration_source == "pivot"
+    assert float(reply.metadata["PivotRMSE"]) < 0.5
 
-    stylus.hold(pivot, frames=1)
+    stylus.pivot_about = None
     assert (await run(workflow, "StartPivotCalibration")).ok
-    stylus.hold(pivot, frames=30)  # no rotation at all
+    await stylus.wait_frames(30)  # held still: no rotation at all
     calibrated = workflow.state.tip_calibration.copy()
+    before = snapshot(workflow)
     reply = await run(workflow, "StopPivotCalibration")
     assert not reply.ok and "kept" in reply.message
     np.testing.assert_array_equal(workflow.state.tip_calibration, calibrated)
+    assert snapshot(workflow) == before
 
 
 def test_every_contract_command_is_in_the_table() -> None:
-    contract = ["SelectTools", "SetModel", "SetPlannedLandmarks", "CollectLandmark", "CollectSurfacePoint", "StartSurfaceSampling", "StopSurfaceSampling", "DeletePoint", "ClearPoints", "RegisterLandmarks", "RegisterSurface", "StartPivotCalibration", "StopPivotCalibration", "CheckPlan", "GetReport", "GetStatus", "Reset"]
+    contract = [
+        "SelectTools",
+        "SetModel",
+        "SetPlannedLandmarks",
+        "CollectLandmark",
+        "CollectSurfacePoint",
+        "StartSurfaceSampling",
+        "StopSurfaceSampling",
+        "DeletePoint",
+        "ClearPoints",
+        "RegisterLandmarks",
+        "RegisterSurface",
+        "StartPivotCalibration",
+        "StopPivotCalibration",
+        "CheckPlan",
+        "GetReport",
+        "GetStatus",
+        "Reset",
+    ]
     assert sorted(COMMANDS) == sorted(contract)

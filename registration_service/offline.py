@@ -90,8 +90,9 @@ def add_register_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--model-space",
         choices=("LPS", "RAS"),
-        default="LPS",
-        help="space of a model file that does not declare one (default LPS, as Slicer assumes)",
+        default="RAS",
+        help="space of a model file that declares none (default RAS: coordinates as they are; LPS is what "
+        "Slicer assumes when it loads such a file)",
     )
     parser.add_argument(
         "--true-transform",

@@ -5,10 +5,14 @@ Coordinate space (Slicer's convention, ``vtkMRMLModelStorageNode``):
 - Slicer >= 4.11 writes ``SPACE=LPS`` (or ``SPACE=RAS``) into the file: the STL ``solid`` line or 80-byte
   binary header, a PLY ``comment``, an OBJ ``#`` comment, the legacy VTK header line or a ``SPACE`` field-data
   string array, a VTP ``SPACE`` field-data array. That declaration is honoured.
-- A file that says nothing is read as **LPS**, as Slicer does for a model file loaded on its own (the storage
-  node's default coordinate system is LPS; RAS is assumed only for legacy MRML scenes). Pass
-  ``assume_space="RAS"`` to read undeclared files as RAS instead. ``TriangleMesh.space_declared`` tells which
-  case applied.
+- A file that says nothing is read as **RAS** (its coordinates are used as they are), by default. Evidence,
+  from ``vtkMRMLModelStorageNode``: Slicer >= 4.11 always writes the ``SPACE`` declaration, and before 4.11
+  it wrote RAS with no declaration (legacy scenes are read as RAS), so an undeclared file is either an old
+  Slicer RAS file or one from another program. Slicer itself, loading a lone undeclared file, assumes LPS
+  (the storage node's default); pass ``assume_space="LPS"`` to reproduce that, e.g. when the planned points
+  were placed on such a model inside a current Slicer. The bundled femur declares nothing and is RAS for
+  every part of this project (simulator, planning, registration). ``TriangleMesh.space_declared`` tells
+  which case applied.
 
 LPS -> RAS negates x and y, a rotation by 180 degrees about z, so triangle winding is unchanged.
 """
@@ -56,7 +60,7 @@ class TriangleMesh:
         self.triangles.setflags(write=False)
 
 
-def load_mesh(path: str | Path, *, assume_space: Space = "LPS") -> TriangleMesh:
+def load_mesh(path: str | Path, *, assume_space: Space = "RAS") -> TriangleMesh:
     """Read a model file into a RAS triangle mesh; raise MeshFormatError naming the file and the fault."""
     p = Path(path)
     suffix = p.suffix.lower()

@@ -149,18 +149,21 @@ def test_vtk_written_femur_reads_back_in_ras(
 
 
 @pytest.mark.parametrize("fmt", ["stl-binary", "ply-binary-le", "vtk51-ascii", "vtp-binary-zlib-u32", "obj"])
-def test_undeclared_space_defaults_to_lps_like_slicer(
+def test_undeclared_space_is_ras_by_default_or_lps_on_request(
     tmp_path: Path, femur_polydata: vtk.vtkPolyData, femur_corners: np.ndarray, fmt: str
 ) -> None:
     suffix, writer = WRITERS[fmt]
     path = tmp_path / f"femur{suffix}"
     writer(femur_polydata, path, None)
     mesh = load_mesh(path)
-    assert mesh.source_space == "LPS" and not mesh.space_declared
-    np.testing.assert_allclose(mesh.vertices[mesh.triangles], femur_corners * FLIP, atol=1e-4)
-    as_ras = load_mesh(path, assume_space="RAS")
-    assert as_ras.source_space == "RAS" and not as_ras.space_declared
-    np.testing.assert_allclose(as_ras.vertices[as_ras.triangles], femur_corners, atol=1e-4)
+    assert mesh.source_space == "RAS" and not mesh.space_declared
+    np.testing.assert_allclose(mesh.vertices[mesh.triangles], femur_corners, atol=1e-4)
+    as_lps = load_mesh(path, assume_space="LPS")  # what Slicer assumes for a lone undeclared file
+    assert as_lps.source_space == "LPS" and not as_lps.space_declared
+    np.testing.assert_allclose(as_lps.vertices[as_lps.triangles], femur_corners * FLIP, atol=1e-4)
+    # a declaration always wins over the assumption
+    writer(femur_polydata, path, "RAS")
+    assert load_mesh(path, assume_space="LPS").source_space == "RAS"
 
 
 def test_bundled_femur(femur_corners: np.ndarray) -> None:
@@ -169,8 +172,8 @@ def test_bundled_femur(femur_corners: np.ndarray) -> None:
     femur = Path(registration_service.__file__).parent / "data" / "ProximalFemur.ply"
     mesh = load_mesh(femur)
     assert mesh.vertices.shape == (1567, 3) and mesh.triangles.shape == (3130, 3)
-    assert mesh.source_space == "LPS" and not mesh.space_declared
-    np.testing.assert_allclose(mesh.vertices[mesh.triangles], femur_corners * FLIP, atol=1e-9)
+    assert mesh.source_space == "RAS" and not mesh.space_declared
+    np.testing.assert_allclose(mesh.vertices[mesh.triangles], femur_corners, atol=1e-9)
     assert not mesh.vertices.flags.writeable and not mesh.triangles.flags.writeable
 
 

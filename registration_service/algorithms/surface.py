@@ -60,7 +60,7 @@ class SurfaceOptions:
     landmark_fail_factor: float = 3.0  # failed if a landmark residual exceeds this x the landmark error
     landmark_warn_factor: float = 2.0
     ambiguity_mm: float = 1.0  # poses further apart than this (worst over the model) count as distinct
-    max_condition: float = 1e8  # failed when the scaled information matrix is this ill-conditioned
+    max_condition: float = 1e6  # failed when the scaled information matrix is this ill-conditioned
 
 
 @dataclass(frozen=True, eq=False)
@@ -280,9 +280,18 @@ class _Solver:
         mapped = np.matmul(self.surface, rotations.transpose(0, 2, 1)) + translations[:, None, :]
         count, points = mapped.shape[:2]
         closest, faces = self.model.closest_points(mapped.reshape(-1, 3))
-        normals = self.model.face_normals[faces].reshape(count, points, 3)
+        face_normals = self.model.face_normals[faces].reshape(count, points, 3)
         offset = mapped - closest.reshape(count, points, 3)
-        residual = (normals * offset).sum(axis=2)
+        distance = np.sqrt((offset**2).sum(axis=2))
+        # The plane through the exact closest point q, perpendicular to x − q: the face's own plane when q lies
+        # inside a face, the tangent plane of the distance field when q is on an edge or a vertex. The residual
+        # is then the signed exact distance, continuous as q moves between faces (no cycling between faces).
+        side = np.where((face_normals * offset).sum(axis=2) < 0.0, -1.0, 1.0)
+        far = distance > 1e-9
+        normals = np.where(
+            far[..., None], offset * (side / np.where(far, distance, 1.0))[..., None], face_normals
+        )
+        residual = side * distance
         arm = mapped - self.centre
         jacobian = np.empty((count, points, 6))
         jacobian[..., 0] = arm[..., 1] * normals[..., 2] - arm[..., 2] * normals[..., 1]
@@ -292,7 +301,7 @@ class _Solver:
         scale = np.maximum(MAD_TO_SIGMA * np.median(np.abs(residual), axis=1), self.scale_floor)
         return {
             "residual": residual,
-            "distance": np.sqrt((offset**2).sum(axis=2)),
+            "distance": distance,
             "jacobian": jacobian,
             "cut": TUKEY_C * scale,
         }
@@ -319,56 +328,89 @@ class _Solver:
     def run(
         self, rotations: FloatArray, translations: FloatArray, opts: SurfaceOptions, probes: FloatArray
     ) -> tuple[FloatArray, FloatArray, int, NDArray[np.bool_]]:
+        """Gauss-Newton with step halving: a step that raised F is retried at half length from where it began."""
         rotations, translations = rotations.copy(), translations.copy()
-        converged = np.zeros(rotations.shape[0], dtype=bool)
+        count = rotations.shape[0]
+        converged = np.zeros(count, dtype=bool)
         radius = float(np.linalg.norm(probes - self.centre, axis=1).max())
+        cuts = np.full(count, np.inf)
+        last_objective = np.full(count, np.inf)
+        last_rotations, last_translations = rotations.copy(), translations.copy()
+        last_step = np.zeros((count, 6))
+        step_length = np.ones(count)
         iterations = 0
         merge_at = 2
         for iteration in range(1, opts.max_iterations + 1):
-            iterations = iteration
             if converged.all():
-                iterations -= 1
                 break
-            active: slice | NDArray[np.intp] = (
-                slice(None) if not converged.any() else np.flatnonzero(~converged)
-            )
+            iterations = iteration
+            active = np.flatnonzero(~converged)
             terms = self._surface_terms(rotations[active], translations[active])
-            jac = terms["jacobian"]
-            weighted = jac * (self._weights(terms["residual"], terms["cut"]) * self.w_s)[..., None]
+            jac, residual = terms["jacobian"], terms["residual"]
+            # The kernel may only narrow, so the weights settle and the iteration converges.
+            cuts[active] = np.minimum(cuts[active], terms["cut"])
+            cut = cuts[active]
+            weights = self._weights(residual, cut) * self.w_s
+            weighted = jac * weights[..., None]
             hessian = np.matmul(weighted.transpose(0, 2, 1), jac)
-            gradient = np.matmul(weighted.transpose(0, 2, 1), terms["residual"][..., None])[..., 0]
+            gradient = np.matmul(weighted.transpose(0, 2, 1), residual[..., None])[..., 0]
+            objective = self.w_s * self._surface_cost(residual, cut[:, None]).sum(axis=1)
             landmarks = self._landmark_terms(rotations[active], translations[active])
             if landmarks is not None:
                 error, ljac = landmarks
                 ljac_t = ljac.transpose(0, 2, 1)
                 hessian += self.w_l * np.matmul(ljac_t, ljac)
                 gradient += self.w_l * np.matmul(ljac_t, error[..., None])[..., 0]
+                objective += self.w_l * (error**2).sum(axis=1)
             step = -_solve(hessian, gradient)
-            step_rotation = rotation_from_vector(step[:, :3])
-            rotations[active] = step_rotation @ rotations[active]
-            translations[active] = (
-                np.matmul(step_rotation, (translations[active] - self.centre)[..., None])[..., 0]
-                + self.centre
-                + step[:, 3:]
+
+            worse = objective > last_objective[active] + 1e-9 * np.abs(objective)
+            better = active[~worse]
+            last_objective[better] = objective[~worse]
+            last_rotations[better] = rotations[better]
+            last_translations[better] = translations[better]
+            last_step[better] = step[~worse]
+            step_length[active] = np.where(
+                worse, 0.5 * step_length[active], np.minimum(1.0, 2.0 * step_length[active])
             )
-            moved = np.sqrt((step[:, :3] ** 2).sum(axis=1)) * radius + np.sqrt((step[:, 3:] ** 2).sum(axis=1))
+            taken = last_step[active] * step_length[active][:, None]
+
+            turn = rotation_from_vector(taken[:, :3])
+            rotations[active] = turn @ last_rotations[active]
+            translations[active] = (
+                np.matmul(turn, (last_translations[active] - self.centre)[..., None])[..., 0]
+                + self.centre
+                + taken[:, 3:]
+            )
+            moved = np.sqrt((taken[:, :3] ** 2).sum(axis=1)) * radius + np.sqrt(
+                (taken[:, 3:] ** 2).sum(axis=1)
+            )
             converged[active] = moved < opts.tolerance_mm
-            if iteration == merge_at and rotations.shape[0] > 1:
+            if iteration == merge_at and count > 1:
                 keep = _distinct(rotations, translations, probes, opts.ambiguity_mm / 4.0)
                 rotations, translations, converged = rotations[keep], translations[keep], converged[keep]
+                cuts, last_objective, step_length = cuts[keep], last_objective[keep], step_length[keep]
+                last_rotations, last_translations, last_step = (
+                    last_rotations[keep],
+                    last_translations[keep],
+                    last_step[keep],
+                )
+                count = len(keep)
         return rotations, translations, iterations, converged
+
+    def _surface_cost(self, residual: FloatArray, cut: FloatArray | float) -> FloatArray:
+        """2ρ(r) per point: Tukey's biweight (r² near zero, c²/3 beyond the cut-off), or r² when not robust."""
+        if not self.robust:
+            return np.asarray(residual**2, dtype=np.float64)
+        ratio = np.minimum((residual / cut) ** 2, 1.0)
+        return np.asarray((np.square(cut) / 3.0) * (1.0 - (1.0 - ratio) ** 3), dtype=np.float64)
 
     def evaluate(self, rotations: FloatArray, translations: FloatArray) -> dict[str, Any]:
         """Objective of each pose, with one common kernel cut-off (from the first start) for comparison."""
         terms = self._surface_terms(rotations, translations)
         common_cut = float(terms["cut"][0]) if self.robust else np.inf
         residual = terms["residual"]
-        if self.robust:
-            ratio = np.minimum((residual / common_cut) ** 2, 1.0)
-            surface_cost = (common_cut**2 / 3.0) * (1.0 - (1.0 - ratio) ** 3)  # 2ρ_Tukey
-        else:
-            surface_cost = residual**2
-        objective = self.w_s * surface_cost.sum(axis=1)
+        objective = self.w_s * self._surface_cost(residual, common_cut).sum(axis=1)
         landmarks = self._landmark_terms(rotations, translations)
         if landmarks is not None:
             objective = objective + self.w_l * (landmarks[0] ** 2).sum(axis=1)
@@ -449,8 +491,8 @@ def _distinct(
 
 
 def _scaled_condition(information: FloatArray, diameter_mm: float) -> float:
-    """Condition number with rotations expressed as mm at the model's radius (unit-independent)."""
-    scale = np.concatenate([np.full(3, 2.0 / max(diameter_mm, 1e-9)), np.ones(3)])
+    """Condition number with rotations expressed as mm at the model's radius (information per mm²)."""
+    scale = np.concatenate([np.full(3, diameter_mm / 2.0), np.ones(3)])
     scaled = information / np.outer(scale, scale)
     values = np.linalg.eigvalsh(scaled)
     return float(values[-1] / values[0]) if values[0] > 0 else float("inf")

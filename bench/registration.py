@@ -1,0 +1,253 @@
+"""Registration benchmark: the simulated paper protocol on the bundled femur, ours vs SlicerIGT's pipeline.
+
+Writes one Markdown section (``python -m bench registration``). Every scenario runs the same trials through
+(1) ``register_surface`` (joint landmark + robust point-to-plane on the exact mesh), (2) SlicerIGT's
+vtkLandmarkTransform + vtkIterativeClosestPointTransform (100 iterations, VTK defaults) and (3) the
+perfect-correspondence floor (paired-point fit of the noisy surface points onto the points truly touched).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from registration_service.algorithms import (
+    prepare_model,
+    register_surface,
+    rigid_fit,
+    surface_distances,
+    tre_from_covariance,
+)
+
+from .registration_sim import PATCH_RADIUS_MM, TRACKER_NOISE_MM, Protocol, load_ct_model
+from .registration_slicer import model_polydata, slicerigt_register
+
+FloatArray = NDArray[np.float64]
+TRIALS = int(os.environ.get("NAVREG_BENCH_TRIALS", "400"))
+SEED = 20261212
+SUCCESS_MM = 2.0
+SCENARIOS = [  # (name, landmark error mm, surface points, outlier fraction)
+    ("LE 1.5 mm, 10 points", 1.5, 10, 0.0),
+    ("LE 3 mm, 10 points", 3.0, 10, 0.0),
+    ("LE 1.5 mm, 10 points, 10% outliers", 1.5, 10, 0.1),
+    ("LE 1.5 mm, 30 points", 1.5, 30, 0.0),
+    ("LE 1.5 mm, 100 points", 1.5, 100, 0.0),
+]
+
+
+@dataclass
+class MethodRecord:
+    errors: list[FloatArray] = field(default_factory=list)  # per trial, per target (mm)
+    times_ms: list[float] = field(default_factory=list)
+    tables: list[dict[str, float]] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        errors = np.array(self.errors)
+        table = (
+            {k: float(np.mean([t[k] for t in self.tables])) for k in self.tables[0]} if self.tables else {}
+        )
+        return {
+            "median": float(np.median(errors)),
+            "p95": float(np.percentile(errors, 95)),
+            "success": float(np.mean(errors.max(axis=1) < SUCCESS_MM)),
+            "time_ms": float(np.median(self.times_ms)) if self.times_ms else float("nan"),
+            **{f"table_{k}": v for k, v in table.items()},
+        }
+
+
+def run() -> str:
+    vertices, triangles = load_ct_model()
+    prep_times = []
+    for _ in range(5):
+        started = time.perf_counter()
+        model = prepare_model(vertices, triangles)
+        prep_times.append((time.perf_counter() - started) * 1e3)
+    prep_ms = float(np.median(prep_times))
+    protocol = Protocol(vertices, triangles)
+    polydata = model_polydata(vertices, triangles)
+    rng = np.random.default_rng(SEED)
+
+    rows = []
+    for name, landmark_error, count, outlier_fraction in SCENARIOS:
+        ours, slicer, floor = MethodRecord(), MethodRecord(), MethodRecord()
+        flagged_bad = bad = flagged = failed = 0
+        expected_rms, measured_rms, paper_metric, worst_error = [], [], [], []
+        for _ in range(TRIALS):
+            trial = protocol.trial(rng, count, landmark_error, outlier_fraction)
+            started = time.perf_counter()
+            result = register_surface(
+                model,
+                trial.surface_measured,
+                trial.landmarks_measured,
+                trial.landmarks_planned,
+                tracker_noise_mm=TRACKER_NOISE_MM,
+                landmark_error_mm=landmark_error,
+            )
+            ours.times_ms.append((time.perf_counter() - started) * 1e3)
+            errors = protocol.target_errors(result.matrix, trial.true_matrix)
+            ours.errors.append(errors)
+            ours.tables.append(result.surface_distance_mm)
+            is_flagged = result.status == "failed" or bool(result.warnings)
+            flagged += is_flagged
+            failed += result.status == "failed"
+            if errors.max() > SUCCESS_MM:
+                bad += 1
+                flagged_bad += is_flagged
+            expected = tre_from_covariance(result.covariance, model.centroid, protocol.targets)
+            expected_rms.append(float(np.sqrt(np.mean(expected**2))))
+            measured_rms.append(float(np.sqrt(np.mean(errors**2))))
+            paper_metric.append(result.surface_distance_mm["mean"])
+            worst_error.append(float(errors.max()))
+
+            started = time.perf_counter()
+            matrix = slicerigt_register(
+                polydata, trial.surface_measured, trial.landmarks_measured, trial.landmarks_planned
+            )
+            slicer.times_ms.append((time.perf_counter() - started) * 1e3)
+            slicer.errors.append(protocol.target_errors(matrix, trial.true_matrix))
+            mapped = trial.surface_measured @ matrix[:3, :3].T + matrix[:3, 3]
+            distances = surface_distances(model, mapped)
+            slicer.tables.append(
+                {
+                    "mean": distances.mean(),
+                    "std": distances.std(),
+                    "rms": np.sqrt((distances**2).mean()),
+                    "max": distances.max(),
+                    "min": distances.min(),
+                }
+            )
+            ideal = rigid_fit(trial.surface_measured, trial.surface_true)
+            floor.errors.append(protocol.target_errors(ideal, trial.true_matrix))
+        rows.append(
+            {
+                "name": name,
+                "count": count,
+                "ours": ours.summary(),
+                "slicer": slicer.summary(),
+                "floor": floor.summary(),
+                "flag_rate_bad": flagged_bad / bad if bad else 1.0,
+                "bad": bad,
+                "flagged": flagged / TRIALS,
+                "failed": failed / TRIALS,
+                "expected_ratio": float(np.mean(expected_rms) / np.mean(measured_rms)),
+                "paper_corr": float(np.corrcoef(paper_metric, worst_error)[0, 1]),
+            }
+        )
+    return _markdown(rows, prep_ms, model.face_count)
+
+
+def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
+    out = [
+        "## Registration accuracy and speed (simulated protocol on the bundled femur)",
+        "",
+        f"CT model: the bundled femur loop-subdivided twice ({faces} faces). Per trial: a random true pose; 4 planned "
+        "landmarks (farthest-point spread over the bone, cap excluded) touched with isotropic localisation error "
+        f"(RMS 3D = the landmark error, LE) plus {TRACKER_NOISE_MM} mm RMS tracker noise; surface points uniform on an "
+        f"exposed patch (bone within {PATCH_RADIUS_MM:g} mm of the greater trochanter's lateral point) with "
+        f"{TRACKER_NOISE_MM} mm RMS noise; outliers lifted 3-10 mm off the bone along the normal. TRE at 51 held-out "
+        f"targets (50 spread over the bone surface + the centre of the bone). {TRIALS} trials per scenario, seed "
+        f"{SEED}; every method sees the same trials. Success = every target < {SUCCESS_MM:g} mm in that trial.",
+        "",
+        "| scenario | method | median TRE | p95 TRE | success | warm ms/registration |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        for key, label in (
+            ("ours", "navreg (joint robust)"),
+            ("slicer", "SlicerIGT pipeline"),
+            ("floor", "perfect correspondences"),
+        ):
+            s = row[key]
+            timing = f"{s['time_ms']:.2f}" if np.isfinite(s["time_ms"]) else "-"
+            out.append(
+                f"| {row['name']} | {label} | {s['median']:.3f} mm | {s['p95']:.3f} mm | {s['success']:.1%} | {timing} |"
+            )
+    out += [
+        "",
+        "The paper's table (mean over trials of each statistic of the exact point-to-surface distance of the "
+        "collected points after registration, mm), and how our quality report behaves:",
+        "",
+        "| scenario | method | mean | STD | RMS | max | min | corr(mean distance, worst TRE) | expected/measured TRE | flagged: TRE > 2 mm trials | flagged: all trials | failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        for key, label in (("ours", "navreg"), ("slicer", "SlicerIGT")):
+            s = row[key]
+            extra = (
+                f"{row['paper_corr']:+.2f} | {row['expected_ratio']:.2f} | "
+                f"{row['flag_rate_bad']:.0%} of {row['bad']} | {row['flagged']:.1%} | {row['failed']:.1%}"
+                if key == "ours"
+                else "- | - | - | - | -"
+            )
+            out.append(
+                f"| {row['name']} | {label} | {s['table_mean']:.3f} | {s['table_std']:.3f} | {s['table_rms']:.3f} | "
+                f"{s['table_max']:.3f} | {s['table_min']:.3f} | {extra} |"
+            )
+    by_name = {row["name"]: row for row in rows}
+    base = by_name["LE 1.5 mm, 10 points"]
+    checks = [
+        (
+            "median TRE ≤ 0.28 mm (LE 1.5 mm, 10 points)",
+            base["ours"]["median"] <= 0.28,
+            f"{base['ours']['median']:.3f} mm",
+        ),
+        (
+            "median TRE ≤ 0.9x SlicerIGT (LE 1.5 mm, 10 points)",
+            base["ours"]["median"] <= 0.9 * base["slicer"]["median"],
+            f"{base['ours']['median'] / base['slicer']['median']:.2f}x",
+        ),
+    ]
+    for name in ("LE 1.5 mm, 30 points", "LE 1.5 mm, 100 points"):
+        r = by_name[name]
+        checks.append(
+            (
+                f"median TRE no worse than SlicerIGT ({name})",
+                r["ours"]["median"] <= r["slicer"]["median"],
+                f"{r['ours']['median']:.3f} vs {r['slicer']['median']:.3f} mm",
+            )
+        )
+    for name in ("LE 3 mm, 10 points", "LE 1.5 mm, 10 points, 10% outliers"):
+        r = by_name[name]
+        checks.append(
+            (f"success ≥ 99% ({name})", r["ours"]["success"] >= 0.99, f"{r['ours']['success']:.1%}")
+        )
+    flag_ok = all(row["flag_rate_bad"] >= 1.0 for row in rows)
+    checks.append(
+        (
+            "every trial with a target error > 2 mm failed or warned",
+            flag_ok,
+            ", ".join(f"{row['flag_rate_bad']:.0%} of {row['bad']}" for row in rows),
+        )
+    )
+    speedup = min(row["slicer"]["time_ms"] / row["ours"]["time_ms"] for row in rows)
+    checks.append(
+        ("warm registration ≥ 10x faster than SlicerIGT (every scenario)", speedup >= 10, f"≥ {speedup:.1f}x")
+    )
+    t10 = max(row["ours"]["time_ms"] for row in rows if row["count"] == 10)
+    t100 = by_name["LE 1.5 mm, 100 points"]["ours"]["time_ms"]
+    checks.append(
+        ("warm registration ≤ 3 ms at 10 points", t10 <= 3.0, f"{t10:.2f} ms (slowest 10-point scenario)")
+    )
+    checks.append(("warm registration ≤ 10 ms at 100 points", t100 <= 10.0, f"{t100:.2f} ms"))
+    checks.append((f"model preparation ≤ 1 s ({faces} faces)", prep_ms <= 1000.0, f"{prep_ms:.0f} ms"))
+    ratios = [row["expected_ratio"] for row in rows]
+    checks.append(
+        (
+            "expected TRE within ±30% of measured (every scenario)",
+            all(0.7 <= r <= 1.3 for r in ratios),
+            ", ".join(f"{r:.2f}" for r in ratios),
+        )
+    )
+    out += ["", "| target | result | measured |", "|---|---|---|"]
+    out += [f"| {label} | {'PASS' if ok else 'MISS'} | {value} |" for label, ok, value in checks]
+    out += [
+        "",
+        f"Model preparation (normals, areas, open3d RaycastingScene BVH): {prep_ms:.0f} ms median of 5. Times are "
+        "wall clock per call on this machine with the model already prepared; SlicerIGT's include building its "
+        "vtkCellLocator, which it does on every run.",
+    ]
+    return "\n".join(out)

@@ -1,0 +1,140 @@
+"""The simulated registration protocol on the bundled femur, shared by the registration benchmark.
+
+A "CT model" (the femur subdivided to ~50k faces), an exposed patch of bone the surgeon can reach, four
+well-spread planned landmarks, held-out targets over the bone, and trials: a random true pose, measured
+landmarks with localisation error, surface points on the patch with tracker noise, optional outliers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+FEMUR = Path(__file__).resolve().parent.parent / "registration_service" / "data" / "ProximalFemur.ply"
+FloatArray = NDArray[np.float64]
+
+CAP_MARGIN_Z_MM = 58.0  # the shaft is cut flat at z ≈ 63 mm; everything above this is cap, not bone
+PATCH_RADIUS_MM = 45.0  # gives the 0.13 mm perfect-correspondence floor the anchors measured at 10 points
+TRACKER_NOISE_MM = 0.25  # RMS 3D
+
+
+def load_ct_model(subdivisions: int = 2) -> tuple[FloatArray, NDArray[np.int64]]:
+    """The bundled femur, loop-subdivided (2 → 50,080 faces), as (vertices, triangles)."""
+    mesh = o3d.io.read_triangle_mesh(str(FEMUR))
+    if subdivisions:
+        mesh = mesh.subdivide_loop(number_of_iterations=subdivisions)
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64)
+
+
+def farthest_points(points: FloatArray, count: int, first: int) -> NDArray[np.intp]:
+    chosen = [first]
+    gap = np.linalg.norm(points - points[first], axis=1)
+    for _ in range(count - 1):
+        chosen.append(int(np.argmax(gap)))
+        gap = np.minimum(gap, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return np.array(chosen)
+
+
+def random_rotation(rng: np.random.Generator) -> FloatArray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class Trial:
+    true_matrix: FloatArray  # reference -> model RAS
+    surface_measured: FloatArray  # reference frame
+    surface_true: FloatArray  # model frame, the noise-free points touched
+    outliers: NDArray[np.intp]
+    landmarks_measured: FloatArray  # reference frame
+    landmarks_planned: FloatArray  # model frame
+
+
+class Protocol:
+    """Geometry of the simulated procedure on one CT model."""
+
+    def __init__(self, vertices: FloatArray, triangles: NDArray[np.int64], n_targets: int = 50) -> None:
+        self.vertices, self.triangles = vertices, triangles
+        corners = vertices[triangles]
+        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        self.areas = np.linalg.norm(cross, axis=1) / 2
+        self.normals = cross / np.maximum(2 * self.areas, 1e-12)[:, None]
+        centres = corners.mean(axis=1)
+        bone_vertex = vertices[:, 2] < CAP_MARGIN_Z_MM
+        bone_face = corners[:, :, 2].max(axis=1) < CAP_MARGIN_Z_MM
+        bone_points = vertices[bone_vertex]
+        # Exposed patch: a 30 mm ball around the most lateral point of the proximal half (greater trochanter side).
+        proximal = bone_points[bone_points[:, 2] < 0]
+        self.patch_centre = proximal[np.argmax(proximal[:, 0])]
+        self.patch_faces = np.flatnonzero(
+            bone_face & (np.linalg.norm(centres - self.patch_centre, axis=1) < PATCH_RADIUS_MM)
+        )
+        start = int(np.argmin(np.linalg.norm(bone_points - self.patch_centre, axis=1)))
+        self.landmarks = bone_points[farthest_points(bone_points, 4, start)]
+        targets = bone_points[farthest_points(bone_points, n_targets, start)]
+        volume_centre = (self.areas @ centres) / self.areas.sum()
+        self.targets = np.vstack([targets, volume_centre])
+
+    def sample_surface(self, rng: np.random.Generator, count: int) -> tuple[FloatArray, FloatArray]:
+        """Uniform-by-area points on the exposed patch and their outward normals."""
+        weights = self.areas[self.patch_faces] / self.areas[self.patch_faces].sum()
+        faces = self.patch_faces[rng.choice(self.patch_faces.size, size=count, p=weights)]
+        a, b = rng.random(count), rng.random(count)
+        flip = a + b > 1
+        a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+        corners = self.vertices[self.triangles[faces]]
+        points = (
+            corners[:, 0]
+            + a[:, None] * (corners[:, 1] - corners[:, 0])
+            + b[:, None] * (corners[:, 2] - corners[:, 0])
+        )
+        return points, self.normals[faces]
+
+    def trial(
+        self,
+        rng: np.random.Generator,
+        n_surface: int,
+        landmark_error_mm: float,
+        outlier_fraction: float = 0.0,
+    ) -> Trial:
+        rotation = random_rotation(rng)
+        translation = rng.normal(scale=100.0, size=3)
+        true = np.eye(4)
+        true[:3, :3], true[:3, 3] = rotation, translation
+        surface, normals = self.sample_surface(rng, n_surface)
+        noisy = surface + rng.normal(scale=TRACKER_NOISE_MM / np.sqrt(3), size=surface.shape)
+        outliers = rng.choice(n_surface, size=int(round(outlier_fraction * n_surface)), replace=False)
+        # An outlier: the stylus was lifted off the bone (soft tissue, air) by 3-10 mm.
+        noisy[outliers] += normals[outliers] * rng.uniform(3.0, 10.0, size=(outliers.size, 1))
+        touched = (
+            self.landmarks
+            + rng.normal(scale=landmark_error_mm / np.sqrt(3), size=self.landmarks.shape)
+            + rng.normal(scale=TRACKER_NOISE_MM / np.sqrt(3), size=self.landmarks.shape)
+        )
+        to_reference = lambda p: (p - translation) @ rotation  # noqa: E731
+        return Trial(
+            true_matrix=true,
+            surface_measured=to_reference(noisy),
+            surface_true=surface,
+            outliers=np.sort(outliers),
+            landmarks_measured=to_reference(touched),
+            landmarks_planned=self.landmarks.copy(),
+        )
+
+    def target_errors(self, estimated: FloatArray, true: FloatArray) -> FloatArray:
+        """Distance at each target between where the estimate and the truth put it (model frame)."""
+        in_reference = (self.targets - true[:3, 3]) @ true[:3, :3]
+        mapped = in_reference @ estimated[:3, :3].T + estimated[:3, 3]
+        return np.asarray(np.linalg.norm(mapped - self.targets, axis=1), dtype=np.float64)

@@ -13,9 +13,15 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to a temporary file beside ``path``, fsync it, rename it over ``path``, fsync the folder."""
     p = Path(path)
+    try:
+        mode = p.stat().st_mode & 0o7777  # keep the permissions of the file being replaced
+    except FileNotFoundError:
+        mode = 0o644  # mkstemp's 0600 would hide reports and transforms from other users
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -22,6 +22,7 @@ from protocols.igtl.commands import CommandRequest, CommandResult
 from tracker_server.config import ConfigError, TrackerConfig, parse_matrix, split_transform_name
 from tracker_server.repository import Pose, ToolStatus, TransformRepository
 from tracker_server.session import TrackerFrame
+from tracker_server.wire import TransformEncoder
 
 logger = logging.getLogger(__name__)
 
@@ -58,34 +59,63 @@ class TransformPublisher:
         self.names = config.server.transform_names
         self.send_invalid = not config.server.send_valid_transforms_only
         self.last_frame: TrackerFrame | None = None
-        # Identity body shared by every invalid transform.
-        self._identity = TransformBody(np.eye(4))
+        self._encoders = {name: TransformEncoder(name) for name in self.names}
 
-    def update(self, frame: TrackerFrame) -> list[Message]:
-        """Load ``frame`` into the repository and return the messages to broadcast (header v2)."""
+    def update(self, frame: TrackerFrame) -> list[tuple[str, Pose]]:
+        """Load ``frame`` into the repository; return the (name, pose) pairs to send, in configured order.
+
+        An invalid pose is left out unless ``send_invalid`` (then it is the identity with its status).
+        """
         self.last_frame = frame
+        repository = self.repository
         for sample in frame.tools:
             name = self.tool_names[sample.tool_id]
             if sample.status is ToolStatus.OK and sample.matrix is not None:
-                pose = Pose(sample.matrix, ToolStatus.OK, sample.frame, frame.acquired_utc)
+                # Built by pose_matrix from CRC-checked, finite reply fields: no second validation.
+                pose = Pose.trusted(sample.matrix, sample.frame, frame.acquired_utc)
             else:
                 pose = Pose.invalid(sample.status, sample.frame, frame.acquired_utc)
-            self.repository.set_transform(name, pose)
-        return self.messages(frame.acquired_utc)
-
-    def messages(self, timestamp: float) -> list[Message]:
-        out = []
+            repository.set_transform(name, pose)
+        selected = []
         for name in self.names:
-            pose = self.repository.get(name)
-            if pose.valid:
-                body = TransformBody(pose.matrix)
-            elif self.send_invalid:
-                body = self._identity
-            else:
-                continue
-            metadata = {"TransformStatus": pose.status.name, "TransformValid": "1" if pose.valid else "0"}
-            out.append(Message("TRANSFORM", name, body, timestamp, metadata, header_version=2))
+            pose = repository.get(name)
+            if pose.valid or self.send_invalid:
+                selected.append((name, pose))
+        return selected
+
+    def encode(
+        self, selected: list[tuple[str, Pose]], timestamp: float, v1: bool, v2: bool
+    ) -> list[tuple[tuple[str, str], bytes, bytes]]:
+        """Wire bytes per selected transform: (stream key, header v1 bytes, header v2 bytes).
+
+        A version not asked for is returned as ``b""``. v2 carries ``TransformStatus``/``TransformValid``.
+        """
+        out = []
+        for name, pose in selected:
+            encoder = self._encoders[name]
+            content = encoder.content(pose.matrix)
+            out.append(
+                (
+                    ("TRANSFORM", name),
+                    encoder.v1(content, timestamp) if v1 else b"",
+                    encoder.v2(content, timestamp, pose.status.name, pose.valid) if v2 else b"",
+                )
+            )
         return out
+
+    def messages(self, frame: TrackerFrame) -> list[Message]:
+        """The same frame as codec :class:`Message` values (header v2), for callers that want values."""
+        return [
+            Message(
+                "TRANSFORM",
+                name,
+                TransformBody(pose.matrix),
+                frame.acquired_utc,
+                {"TransformStatus": pose.status.name, "TransformValid": "1" if pose.valid else "0"},
+                header_version=2,
+            )
+            for name, pose in self.update(frame)
+        ]
 
 
 class CommandHandler:

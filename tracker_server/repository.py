@@ -70,13 +70,26 @@ class Pose:
     def invalid(cls, status: ToolStatus, frame: int = 0, timestamp: float = 0.0) -> Pose:
         return cls(_IDENTITY, status, frame, timestamp)
 
+    @classmethod
+    def trusted(cls, matrix: np.ndarray, frame: int, timestamp: float) -> Pose:
+        """A valid pose from a product of validated poses: skips the copy and the finiteness check."""
+        pose = object.__new__(cls)
+        if matrix.flags.writeable:
+            matrix.setflags(write=False)
+        object.__setattr__(pose, "matrix", matrix)
+        object.__setattr__(pose, "status", ToolStatus.OK)
+        object.__setattr__(pose, "frame", frame)
+        object.__setattr__(pose, "timestamp", timestamp)
+        return pose
+
 
 def invert_rigid(matrix: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 transform (R^T, -R^T t), exact for orthonormal R."""
-    out = np.eye(4)
+    out = np.empty((4, 4))
     rotation_t = matrix[:3, :3].T
     out[:3, :3] = rotation_t
     out[:3, 3] = -rotation_t @ matrix[:3, 3]
+    out[3] = (0.0, 0.0, 0.0, 1.0)
     return out
 
 
@@ -93,6 +106,7 @@ class TransformRepository:
         self._neighbours: dict[str, set[str]] = {}
         self._persistent: set[tuple[str, str]] = set()
         self._paths: dict[tuple[str, str], list[str] | None] = {}
+        self._plans: dict[str, list[tuple[tuple[str, str], bool]] | None] = {}
 
     def set_transform(self, name: str, pose: Pose, persistent: bool = False) -> None:
         parts = split_transform_name(name)
@@ -113,6 +127,7 @@ class TransformRepository:
             self._neighbours.setdefault(source, set()).add(target)
             self._neighbours.setdefault(target, set()).add(source)
             self._paths.clear()
+            self._plans.clear()
 
     def is_persistent(self, name: str) -> bool:
         parts = split_transform_name(name)
@@ -147,36 +162,50 @@ class TransformRepository:
         self._paths[key] = path
         return path
 
-    def _edge(self, a: str, b: str) -> tuple[np.ndarray, Pose]:
-        pose = self._edges.get((a, b))
-        if pose is not None:
-            return pose.matrix, pose
-        pose = self._edges[(b, a)]
-        return invert_rigid(pose.matrix), pose
-
-    def get(self, name: str) -> Pose:
-        """The pose for ``name``; status PATH_NOT_FOUND when no chain connects the two frames."""
+    def _plan(self, name: str) -> list[tuple[tuple[str, str], bool]] | None:
+        """The edges (stored key, inverted?) that chain into ``name``, cached until the graph changes."""
+        plan = self._plans.get(name, False)
+        if plan is not False:
+            return plan  # type: ignore[return-value]
         parts = split_transform_name(name)
         if parts is None:
             raise ValueError(f"{name!r} is not a <From>To<To> transform name")
         source, target = parts
         path = self._path(source, target) if source != target else [source]
-        if path is None:
+        result: list[tuple[tuple[str, str], bool]] | None = None
+        if path is not None:
+            result = [
+                ((a, b), False) if (a, b) in self._edges else ((b, a), True)
+                for a, b in zip(path, path[1:], strict=False)
+            ]
+        self._plans[name] = result
+        return result
+
+    def get(self, name: str) -> Pose:
+        """The pose for ``name``; status PATH_NOT_FOUND when no chain connects the two frames."""
+        plan = self._plan(name)
+        if plan is None:
             return Pose.invalid(ToolStatus.PATH_NOT_FOUND)
-        matrix = np.eye(4)
+        matrix: np.ndarray | None = None
         worst: ToolStatus | None = None  # the highest non-OK status of the parts (UNKNOWN counts as invalid)
         frame = 0
         timestamp = 0.0
-        for a, b in zip(path, path[1:], strict=False):
-            edge_matrix, pose = self._edge(a, b)
-            matrix = edge_matrix @ matrix
-            if pose.status is not ToolStatus.OK and (worst is None or pose.status > worst):
-                worst = pose.status
-            frame = max(frame, pose.frame)
-            timestamp = max(timestamp, pose.timestamp)
+        edges = self._edges
+        for key, inverted in plan:
+            pose = edges[key]
+            if pose.status is not ToolStatus.OK:
+                if worst is None or pose.status > worst:
+                    worst = pose.status
+            elif worst is None:
+                part = invert_rigid(pose.matrix) if inverted else pose.matrix
+                matrix = part if matrix is None else part @ matrix
+            if pose.frame > frame:
+                frame = pose.frame
+            if pose.timestamp > timestamp:
+                timestamp = pose.timestamp
         if worst is not None:
             return Pose.invalid(worst, frame, timestamp)
-        return Pose(matrix, ToolStatus.OK, frame, timestamp)
+        return Pose.trusted(_IDENTITY if matrix is None else matrix, frame, timestamp)
 
     def get_many(self, names: Iterable[str]) -> dict[str, Pose]:
         return {name: self.get(name) for name in names}

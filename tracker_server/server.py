@@ -78,14 +78,20 @@ class TrackerServer:
         self.tool_status = {tool: ToolStatus.REQ_TIMEOUT.name for tool in self.tool_status}
 
     def publish(self, frame: TrackerFrame) -> None:
-        """Broadcast one frame (runs on the event loop)."""
+        """Send one frame to every client at its header version (runs on the event loop)."""
         self.frames_received += 1
         for sample in frame.tools:
             self.tool_status[sample.tool_id] = sample.status.name
-        broadcast = self.igtl.broadcast
-        for message in self.publisher.update(frame):
-            broadcast(message)
-            self.messages_sent += 1
+        selected = self.publisher.update(frame)
+        clients = self.igtl.clients
+        if not clients or not selected:
+            return
+        versions = {client.header_version for client in clients}
+        encoded = self.publisher.encode(selected, frame.acquired_utc, 1 in versions, 2 in versions)
+        for key, v1, v2 in encoded:
+            for client in clients:
+                client.send_stream_bytes(key, v2 if client.header_version == 2 else v1)
+        self.messages_sent += len(encoded) * len(clients)
 
     # --------------------------------------------------------------- commands
 

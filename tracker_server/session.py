@@ -394,11 +394,15 @@ class NdiSession:
         )
 
     def track(self) -> None:
-        """Poll at twice the device rate and hand on each new frame number once."""
-        period = 1.0 / (2.0 * self._config.device.rate_hz)
+        """Poll in step with the device's frame clock and hand on each new frame number once.
+
+        After a new frame the next poll waits 3/4 of a frame period; a poll that finds the same frame
+        number retries after 1/8 period. So each frame is seen about 1/8 period after it exists, at
+        roughly 1.5 polls per frame, without knowing the device's phase.
+        """
+        period = 1.0 / self._config.device.rate_hz
         last_frame: int | None = None
         bad_replies = 0
-        next_poll = time.monotonic()
         while not self._stop.is_set():
             try:
                 reply = self.poll()
@@ -419,9 +423,9 @@ class NdiSession:
                 self.frames_published += 1
                 logger.log(TRACE, "frame %d", tracker_frame.frame)
                 self._on_frame(tracker_frame)
-            next_poll += period
-            delay = next_poll - time.monotonic()
+                delay = 0.75 * period
+            else:
+                delay = 0.125 * period
+            delay -= time.perf_counter() - tracker_frame.reply_end_perf
             if delay > 0:
                 self._stop.wait(delay)
-            else:
-                next_poll = time.monotonic()

@@ -98,7 +98,7 @@ def measure(
 
 
 def marker_sigma_for_tip_rms(
-    definition: ToolDefinition, tip_in_tool: np.ndarray, tip_rms_mm: float, trials: int = 2000, seed: int = 7
+    definition: ToolDefinition, tip_in_tool: np.ndarray, tip_rms_mm: float, trials: int = 1000, seed: int = 7
 ) -> float:
     """Per-axis marker noise σ that gives ``tip_rms_mm`` RMS 3D error at ``tip_in_tool`` after the fit.
 

@@ -24,6 +24,7 @@ ROMS = ROOT / "configs" / "roms"
 STYLUS_ROM = str(ROMS / "stylus.rom")
 REFERENCE_ROM = str(ROMS / "reference.rom")
 TOOL_ROM = str(ROMS / "tool.rom")
+FEMUR_PATH = ROOT / "registration_service" / "data" / "ProximalFemur.ply"
 
 
 @dataclass
@@ -35,10 +36,14 @@ class SimProcess:
     _buffer: bytes = b""
 
     def control(self, request: dict[str, Any], timeout: float = 5.0) -> dict[str, Any]:
+        return self.control_line((json.dumps(request) + "\n").encode(), timeout)
+
+    def control_line(self, line: bytes, timeout: float = 5.0) -> dict[str, Any]:
+        """Send one raw line on the control connection and return the decoded reply."""
         if self._control is None:
             self._control = socket.create_connection(self.control_address, timeout=timeout)
         self._control.settimeout(timeout)
-        self._control.sendall((json.dumps(request) + "\n").encode())
+        self._control.sendall(line)
         while b"\n" not in self._buffer:
             chunk = self._control.recv(65536)
             if not chunk:
@@ -112,7 +117,7 @@ def sim_factory(venv_bin: Path) -> Iterator[Callable[..., SimProcess]]:
 
 @pytest.fixture
 def sim(sim_factory: Callable[..., SimProcess]) -> SimProcess:
-    return sim_factory("--seed", "3")
+    return sim_factory("--seed", "3", "--rate-hz", "50")
 
 
 def _child(conn: Any, fn: Callable[..., Any], args: tuple[Any, ...]) -> None:
@@ -141,3 +146,76 @@ def run_client(fn: Callable[..., Any], *args: Any, timeout: float = 30.0) -> Any
     if status == "error":
         pytest.fail(f"client {fn.__name__} failed:\n{value}")
     return value
+
+
+class SerialClient:
+    """A minimal Combined API host built on the project's codec and pyserial (timeouts everywhere)."""
+
+    def __init__(self, path: str, timeout: float = 1.0) -> None:
+        import serial
+
+        from protocols.ndi import ReplyFramer
+
+        self.port = serial.Serial(path, 9600, timeout=0.05)
+        self.timeout = timeout
+        self.framer = ReplyFramer()
+        self.frames: list[bytes] = []
+
+    def close(self) -> None:
+        self.port.close()
+
+    def read_frame(self, timeout: float | None = None) -> bytes | None:
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while not self.frames and time.monotonic() < deadline:
+            self.frames += self.framer.feed(self.port.read(max(1, self.port.in_waiting)))
+        return self.frames.pop(0) if self.frames else None
+
+    def raw(self, command: bytes, timeout: float | None = None) -> bytes | None:
+        self.port.write(command)
+        return self.read_frame(timeout)
+
+    def command(self, name: str, params: str = "") -> Any:
+        from protocols.ndi import build_command, parse_reply, raise_for_reply
+
+        frame = self.raw(build_command(name, params))
+        if frame is None:
+            raise TimeoutError(f"no reply to {name}")
+        return raise_for_reply(parse_reply(frame))
+
+    def load_tool(self, rom_path: str) -> int:
+        from protocols.ndi import parse_phrq
+
+        reply = self.command("PHRQ", "*********1****")
+        handle = parse_phrq(reply.text)
+        data = Path(rom_path).read_bytes()
+        for address in range(0, len(data), 64):
+            chunk = data[address : address + 64].ljust(64, b"\0")
+            self.command("PVWR", f"{handle:02X}{address:04X}{chunk.hex().upper()}")
+        self.command("PINIT", f"{handle:02X}")
+        self.command("PENA", f"{handle:02X}D")
+        return handle
+
+    def bx(self, option: str = "0801") -> Any:
+        from protocols.ndi import parse_bx
+
+        frame = self.raw(f"BX:{option}".encode() + b"%04X\r" % _crc(f"BX:{option}".encode()))
+        if frame is None:
+            raise TimeoutError("no reply to BX")
+        return parse_bx(frame)
+
+
+def _crc(data: bytes) -> int:
+    from protocols.ndi import crc16
+
+    return crc16(data)
+
+
+@pytest.fixture
+def tracking_client(sim: SimProcess) -> Iterator[tuple[SimProcess, SerialClient, dict[str, int]]]:
+    """The simulator tracking Stylus and Reference for a pyserial client at 9600 baud."""
+    client = SerialClient(sim.endpoint)
+    client.command("INIT")
+    handles = {"Stylus": client.load_tool(STYLUS_ROM), "Reference": client.load_tool(REFERENCE_ROM)}
+    client.command("TSTART")
+    yield sim, client, handles
+    client.close()

@@ -1,0 +1,228 @@
+"""The control interface of a running vicra-sim, observed through the serial protocol."""
+
+from __future__ import annotations
+
+import socket
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from protocols.ndi import (
+    PORT_OUT_OF_VOLUME,
+    HandleStatus,
+    NdiCrcError,
+    NdiProtocolError,
+    ResetReply,
+    build_command,
+    parse_reply,
+    pose_matrix,
+)
+from vicra_sim.model import load_ply
+
+from .conftest import FEMUR_PATH, STYLUS_ROM, SerialClient, SimProcess
+
+FEMUR = load_ply(FEMUR_PATH)
+
+
+def _tip_in_tracker(truth: dict[str, Any], point_ras: np.ndarray) -> np.ndarray:
+    reference_to_tracker = np.array(truth["tools"]["Reference"]["ToTracker"])
+    ras_to_reference = np.linalg.inv(np.array(truth["ReferenceToRas"]))
+    return (reference_to_tracker @ ras_to_reference @ [*point_ras, 1.0])[:3]
+
+
+def _stylus_tips(client: SerialClient, handle: int, n: int) -> np.ndarray:
+    """Tip positions from ``n`` distinct frames after the current one."""
+    tips, last = [], client.bx().tools[0].frame
+    while len(tips) < n:
+        tool = client.bx().tool(handle)
+        assert tool is not None and tool.status is HandleStatus.VALID, tool
+        if tool.frame != last:
+            tips.append((pose_matrix(tool) @ [0.0, 0.0, -160.0, 1.0])[:3])
+            last = tool.frame
+        time.sleep(0.005)
+    return np.array(tips)
+
+
+def test_place_tip_puts_the_tip_on_the_phantom(tracking_client: Any) -> None:
+    sim, client, handles = tracking_client
+    point = FEMUR.vertices[321]
+    sim.ok({"cmd": "place_tip", "point": point.tolist()})
+    truth = sim.ok({"cmd": "ground_truth"})
+    expected = _tip_in_tracker(truth, point)
+    stylus_to_tracker = np.array(truth["tools"]["Stylus"]["ToTracker"])
+    assert np.allclose((stylus_to_tracker @ [0, 0, -160.0, 1])[:3], expected, atol=1e-6)
+    tips = _stylus_tips(client, handles["Stylus"], 40)
+    errors = np.linalg.norm(tips - expected, axis=1)
+    rms = float(np.sqrt(np.mean(errors**2)))
+    assert 0.12 < rms < 0.45, rms  # default --noise-mm 0.25 RMS at the tip
+    assert np.linalg.norm(tips.mean(axis=0) - expected) < 0.2
+
+
+def test_bad_requests_change_nothing(sim: SimProcess) -> None:
+    before = sim.ok({"cmd": "ground_truth"})
+    far = (FEMUR.vertices[0] + 50.0).tolist()
+    for request in (
+        {"cmd": "place_tip", "point": far},
+        {"cmd": "place_tip", "point": [1, 2]},
+        {"cmd": "place_tip"},
+        {"cmd": "hide", "tool": "Scalpel"},
+        {"cmd": "move_reference", "matrix": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
+        {"cmd": "move_tool", "tool": "Tool", "matrix": "eye"},
+        {"cmd": "fault", "kind": "meteor", "duration_s": 1},
+        {"cmd": "fault", "kind": "stall", "duration_s": -1},
+        {"cmd": "pivot", "center": FEMUR.vertices[0].tolist(), "angle_deg": 200},
+        {"cmd": "teleport"},
+        {"no": "cmd"},
+    ):
+        reply = sim.control(request)
+        assert reply["ok"] is False and reply["error"], request
+    for line in (b"{not json\n", b"[1, 2]\n", b"\xff\xfe\n"):
+        reply = sim.control_line(line)
+        assert reply["ok"] is False and reply["error"], line
+    after = sim.ok({"cmd": "ground_truth"})
+    assert after["tools"] == before["tools"] and after["ReferenceToRas"] == before["ReferenceToRas"]
+    assert sim.ok({"cmd": "status"})["faults"] == []
+
+
+def _next_frame(client: SerialClient, after: int, timeout: float = 2.0) -> Any:
+    """The first BX reply of a frame later than ``after``: scene changes show from the next frame."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        reply = client.bx()
+        if reply.tools and reply.tools[0].frame != after:
+            return reply
+        time.sleep(0.005)
+    raise TimeoutError("frame number did not advance")
+
+
+def test_hide_and_show(tracking_client: Any) -> None:
+    sim, client, handles = tracking_client
+    frame = client.bx().tools[0].frame
+    sim.ok({"cmd": "hide", "tool": "Stylus"})
+    reply = _next_frame(client, frame)
+    stylus = reply.tool(handles["Stylus"])
+    assert stylus is not None and stylus.status is HandleStatus.MISSING and stylus.port_status == 0x31
+    assert reply.tool(handles["Reference"]).status is HandleStatus.VALID  # type: ignore[union-attr]
+    assert sim.ok({"cmd": "ground_truth"})["tools"]["Stylus"]["visible"] is False
+    sim.ok({"cmd": "show", "tool": "Stylus"})
+    reply = _next_frame(client, reply.tools[0].frame)
+    assert reply.tool(handles["Stylus"]).status is HandleStatus.VALID  # type: ignore[union-attr]
+
+
+def test_move_reference_moves_the_phantom_too(tracking_client: Any) -> None:
+    sim, client, handles = tracking_client
+    before = sim.ok({"cmd": "ground_truth"})
+    moved = np.array(before["tools"]["Reference"]["ToTracker"])
+    c, s = np.cos(np.radians(10)), np.sin(np.radians(10))
+    moved[:3, :3] = moved[:3, :3] @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    moved[:3, 3] += [20.0, -15.0, 30.0]
+    frame = client.bx().tools[0].frame
+    sim.ok({"cmd": "move_reference", "matrix": moved.tolist()})
+    after = sim.ok({"cmd": "ground_truth"})
+    assert np.allclose(after["tools"]["Reference"]["ToTracker"], moved)
+    assert after["ReferenceToRas"] == before["ReferenceToRas"]
+    reference = _next_frame(client, frame).tool(handles["Reference"])
+    assert reference is not None and np.linalg.norm(pose_matrix(reference)[:3, 3] - moved[:3, 3]) < 1.0
+    point = FEMUR.vertices[900]
+    sim.ok({"cmd": "place_tip", "point": point.tolist()})
+    tips = _stylus_tips(client, handles["Stylus"], 5)
+    assert np.linalg.norm(tips.mean(axis=0) - _tip_in_tracker(after, point)) < 0.6
+
+
+def test_pivot_keeps_the_tip_still(tracking_client: Any) -> None:
+    sim, client, handles = tracking_client
+    point = FEMUR.vertices[40]
+    sim.ok({"cmd": "pivot", "center": point.tolist(), "angle_deg": 25, "period_s": 0.5})
+    expected = _tip_in_tracker(sim.ok({"cmd": "ground_truth"}), point)
+    axes, tips, last = [], [], client.bx().tools[0].frame
+    while len(tips) < 12:
+        tool = client.bx().tool(handles["Stylus"])
+        assert tool is not None and tool.status is HandleStatus.VALID
+        if tool.frame != last:
+            m = pose_matrix(tool)
+            tips.append((m @ [0.0, 0.0, -160.0, 1.0])[:3])
+            axes.append(m[:3, 2])
+            last = tool.frame
+        time.sleep(0.01)
+    assert np.linalg.norm(np.array(tips) - expected, axis=1).max() < 1.5
+    spread = max(np.degrees(np.arccos(np.clip(a @ b, -1, 1))) for a in axes for b in axes)
+    assert spread > 20.0
+
+
+def test_out_of_volume_flags(tracking_client: Any) -> None:
+    sim, client, handles = tracking_client
+    far = np.array(sim.ok({"cmd": "ground_truth"})["tools"]["Stylus"]["ToTracker"])
+    far[:3, 3] = [0.0, 0.0, -1800.0]  # beyond the characterised volume, still in view
+    frame = client.bx().tools[0].frame
+    sim.ok({"cmd": "move_tool", "tool": "Stylus", "matrix": far.tolist()})
+    all_transforms = _next_frame(client, frame).tool(handles["Stylus"])
+    assert all_transforms is not None and all_transforms.status is HandleStatus.VALID
+    assert all_transforms.port_status & PORT_OUT_OF_VOLUME
+    normal = client.bx("0001").tool(handles["Stylus"])
+    assert normal is not None and normal.status is HandleStatus.MISSING
+    assert normal.port_status == 0x31 | PORT_OUT_OF_VOLUME
+
+
+def test_faults_are_visible_to_a_client(tracking_client: Any) -> None:
+    sim, client, handles = tracking_client
+    sim.ok({"cmd": "fault", "kind": "bad_crc", "duration_s": 0.3})
+    with pytest.raises(NdiCrcError):
+        parse_reply(client.raw(build_command("BX", "0801")) or b"")
+    with pytest.raises(NdiCrcError):
+        client.command("BEEP", "1")
+    time.sleep(0.35)
+    assert client.command("BEEP", "1").text == "1"
+
+    sim.ok({"cmd": "fault", "kind": "garbage", "duration_s": 0.3})
+    with pytest.raises(NdiProtocolError):
+        client.command("BEEP", "1")
+    time.sleep(0.35)
+    assert client.bx().tool(handles["Stylus"]) is not None
+
+    sim.ok({"cmd": "fault", "kind": "stall", "duration_s": 0.5})
+    assert client.raw(build_command("BEEP", "1"), timeout=0.3) is None
+    time.sleep(0.3)
+    assert client.command("BEEP", "1").text == "1"
+
+    sim.ok({"cmd": "fault", "kind": "reset"})
+    frame = client.read_frame(1.0)
+    assert frame == b"RESETBE6F\r" and isinstance(parse_reply(frame), ResetReply)
+    assert client.raw(build_command("TX", "0801")) == b"ERROR103B02\r"  # uninitialised after reset
+
+
+def test_serial_break_via_pyserial_recipe(sim: SimProcess) -> None:
+    client = SerialClient(sim.endpoint)
+    try:
+        client.command("INIT")
+        client.command("COMM", "50000")
+        time.sleep(0.1)
+        client.port.baudrate = 115200
+        client.load_tool(STYLUS_ROM)
+        client.port.reset_input_buffer()
+        client.port.reset_output_buffer()
+        client.port.baudrate = 9600
+        assert client.read_frame(2.0) == b"RESETBE6F\r"
+        assert sim.ok({"cmd": "status"})["handles"] == {}
+    finally:
+        client.close()
+
+
+def test_tcp_disconnect_fault(sim_factory: Any) -> None:
+    sim = sim_factory("--tcp", "127.0.0.1:0")
+    host, port = sim.endpoint.rsplit(":", 1)
+    with socket.create_connection((host, int(port)), timeout=2) as s:
+        s.sendall(b"INIT:E3A5\r")
+        assert s.recv(64) == b"OKAYA896\r"
+        sim.ok({"cmd": "fault", "kind": "disconnect", "duration_s": 0.4})
+        time.sleep(0.15)
+        try:
+            closed = s.recv(64) == b""
+        except ConnectionError:
+            closed = True
+        assert closed
+    time.sleep(0.4)
+    with socket.create_connection((host, int(port)), timeout=2) as s:
+        s.sendall(b"INIT:E3A5\r")
+        assert s.recv(64) == b"OKAYA896\r"

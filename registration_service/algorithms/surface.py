@@ -48,7 +48,10 @@ class SurfaceOptions:
 
     max_iterations: int = 30
     tolerance_mm: float = 0.01  # convergence: largest displacement of the model by the last step
-    start_rotations_deg: tuple[float, ...] = (4.0,)  # each angle adds 6 starts (± about x, y, z)
+    start_rotations_deg: tuple[float, ...] = (4.0,)  # each angle adds 6 restarts (± about x, y, z)
+    restarts: str = (
+        "auto"  # "auto": only when the first fit looks wrong (see _Solver.suspicious); "always"; "never"
+    )
     robust: bool = True
     kernel_floor_sigmas: float = (
         2.0  # the Tukey scale never drops below this many σ_s (efficiency at the Gaussian)
@@ -147,7 +150,7 @@ def register_surface(
     pivot = planned.mean(axis=0) if has_landmarks else apply(start, surface).mean(axis=0)
     probes = _probe_points(model, planned)
 
-    rotations, translations = _starts(start, pivot, opts.start_rotations_deg)
+    rotations, translations = _starts(start, pivot, ())
     solver = _Solver(
         model,
         surface,
@@ -160,9 +163,23 @@ def register_surface(
         opts.kernel_floor_sigmas * sigma_s,
     )
     rotations, translations, iterations, converged = solver.run(rotations, translations, opts, probes)
+    final = solver.evaluate(rotations, translations)
+    if opts.restarts == "always" or (
+        opts.restarts == "auto" and solver.suspicious(final, bool(converged[0]), landmark_error, opts)
+    ):
+        # Guard against a local minimum: restart from the initial pose turned about the landmark centroid,
+        # and keep the lowest objective (the first fit stays a candidate).
+        more_rotations, more_translations = _starts(start, pivot, opts.start_rotations_deg)
+        more_rotations, more_translations, more_iterations, more_converged = solver.run(
+            more_rotations[1:], more_translations[1:], opts, probes
+        )
+        rotations = np.concatenate([rotations, more_rotations])
+        translations = np.concatenate([translations, more_translations])
+        converged = np.concatenate([converged, more_converged])
+        iterations += more_iterations
+        final = solver.evaluate(rotations, translations)
     iterated = time.perf_counter()
 
-    final = solver.evaluate(rotations, translations)
     objectives = final["objective"]
     best = int(np.argmin(objectives))
     matrix = homogeneous(rotations[best], translations[best])
@@ -398,6 +415,28 @@ class _Solver:
                 count = len(keep)
         return rotations, translations, iterations, converged
 
+    def suspicious(
+        self, final: dict[str, Any], converged: bool, landmark_error: float, opts: SurfaceOptions
+    ) -> bool:
+        """Does the first fit (index 0) look like a local minimum: not converged, a landmark far off, or
+        a χ² (inlier surface residuals + landmarks, in noise units) above its 99.9% point?"""
+        residual = final["residual"][0]
+        inliers = np.abs(residual) < final["cut"][0] if self.robust else np.ones(residual.shape, dtype=bool)
+        chi2 = self.w_s * float((residual[inliers] ** 2).sum())
+        dof = int(inliers.sum()) - 6
+        landmarks = self._landmark_terms(final["rotations"], final["translations"])
+        if landmarks is not None:
+            error = landmarks[0][0].reshape(-1, 3)
+            chi2 += self.w_l * float((error**2).sum())
+            dof += error.size
+            if np.sqrt((error**2).sum(axis=1)).max() > opts.landmark_warn_factor * landmark_error:
+                return True
+        if not converged or dof < 1:
+            return True
+        # Wilson-Hilferty approximation of the χ² quantile (z = 3.09 for 99.9%).
+        quantile = dof * (1.0 - 2.0 / (9.0 * dof) + 3.09 * np.sqrt(2.0 / (9.0 * dof))) ** 3
+        return chi2 > quantile
+
     def _surface_cost(self, residual: FloatArray, cut: FloatArray | float) -> FloatArray:
         """2ρ(r) per point: Tukey's biweight (r² near zero, c²/3 beyond the cut-off), or r² when not robust."""
         if not self.robust:
@@ -415,6 +454,7 @@ class _Solver:
         if landmarks is not None:
             objective = objective + self.w_l * (landmarks[0] ** 2).sum(axis=1)
         terms["objective"] = objective
+        terms["rotations"], terms["translations"] = rotations[:1], translations[:1]
         return terms
 
     def information(self, jacobian: FloatArray, inliers: NDArray[np.bool_]) -> FloatArray:
@@ -448,6 +488,8 @@ def _options(options: dict[str, Any], max_iterations: int | None) -> SurfaceOpti
     opts = SurfaceOptions(**options)
     if int(opts.max_iterations) < 1:
         raise RegistrationInputError(f"max_iterations must be at least 1, got {opts.max_iterations}")
+    if opts.restarts not in ("auto", "always", "never"):
+        raise RegistrationInputError(f"restarts must be 'auto', 'always' or 'never', got {opts.restarts!r}")
     if opts.tolerance_mm <= 0:
         raise RegistrationInputError(f"tolerance_mm must be positive, got {opts.tolerance_mm}")
     return opts

@@ -184,8 +184,11 @@ def _read_stl(data: bytes) -> tuple[FloatArray, IntArray, Space | None]:
 
 
 def _merge_corners(corners: FloatArray) -> tuple[FloatArray, IntArray]:
-    vertices, inverse = np.unique(corners, axis=0, return_inverse=True)
-    return vertices, inverse.reshape(-1, 3).astype(np.int64)
+    """Shared vertices of STL facet corners (exact coordinate matches), via a byte view (much faster than axis=0)."""
+    rows = np.ascontiguousarray(corners + 0.0)  # + 0.0 turns -0.0 into 0.0 so equal points have equal bytes
+    keys = rows.view(np.dtype((np.void, rows.dtype.itemsize * 3))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    return rows[first], inverse.reshape(-1, 3).astype(np.int64)
 
 
 def _read_stl_binary(data: bytes, count: int) -> tuple[FloatArray, IntArray, Space | None]:
@@ -199,24 +202,26 @@ def _read_stl_binary(data: bytes, count: int) -> tuple[FloatArray, IntArray, Spa
 
 
 def _read_stl_ascii(data: bytes) -> tuple[FloatArray, IntArray, Space | None]:
-    text = data.decode("ascii", errors="strict")
-    first_line = text.lstrip().split("\n", 1)[0]
-    if not re.search(r"^\s*endsolid\b", text, re.MULTILINE | re.IGNORECASE):
+    first_line, _, body = data.lstrip().partition(b"\n")
+    body = body.lower()  # keywords are case-insensitive; numbers are unaffected
+    if b"endsolid" not in body:
         raise MeshFormatError("ASCII STL is truncated (no 'endsolid')")
-    facets = len(re.findall(r"^\s*endfacet\b", text, re.MULTILINE | re.IGNORECASE))
-    numbers = r"([-+0-9.eEinfINFaA]+)"
-    rows = re.findall(
-        rf"^\s*vertex\s+{numbers}\s+{numbers}\s+{numbers}\s*$", text, re.MULTILINE | re.IGNORECASE
-    )
+    facets = body.count(b"endfacet")
+    rows = re.findall(rb"^[ \t]*vertex[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)[ \t]*\r?$", body, re.MULTILINE)
+    vertex_lines = body.count(b"vertex")
+    if len(rows) != vertex_lines:
+        raise MeshFormatError(
+            f"ASCII STL has {vertex_lines - len(rows)} vertex line(s) without exactly 3 numbers"
+        )
     if len(rows) != 3 * facets:
         raise MeshFormatError(
             f"ASCII STL has {facets} facets but {len(rows)} vertex lines (expected {3 * facets})"
         )
-    corners = np.array(rows, dtype=np.float64).reshape(-1, 3)
+    corners = np.array(rows).astype(np.float64).reshape(-1, 3) if rows else np.zeros((0, 3))
     if not np.all(np.isfinite(corners)):
         raise MeshFormatError("a facet corner is not finite (NaN or infinity)")
     vertices, triangles = _merge_corners(corners)
-    return vertices, triangles, _declared_space(first_line.encode())
+    return vertices, triangles, _declared_space(first_line)
 
 
 # --- PLY ------------------------------------------------------------------------------------------------------
@@ -321,6 +326,16 @@ def _ply_ascii(body: bytes, elements: list[_PlyElement]) -> dict[str, dict[str, 
             table = table.reshape(el.count, len(el.properties))
             out[el.name] = {p.name: table[:, i] for i, p in enumerate(el.properties)}
             continue
+        if len(el.properties) == 1 and el.properties[0].count_dtype is not None:
+            try:
+                flat = np.array(" ".join(chunk).split(), dtype=np.int64)
+            except ValueError:
+                flat = np.zeros(1, dtype=np.int64)  # not plain integers: the row-by-row path below explains
+            if el.count and flat.size % el.count == 0:
+                table = flat.reshape(el.count, -1)
+                if table.shape[1] == 4 and np.all(table[:, 0] == 3):  # all triangles: the common case
+                    out[el.name] = {el.properties[0].name: table[:, 1:]}
+                    continue
         cols: dict[str, list[object]] = {p.name: [] for p in el.properties}
         for i, ln in enumerate(chunk):
             tokens = ln.split()

@@ -332,9 +332,9 @@ def _ply_ascii(body: bytes, elements: list[_PlyElement]) -> dict[str, dict[str, 
             except ValueError:
                 flat = np.zeros(1, dtype=np.int64)  # not plain integers: the row-by-row path below explains
             if el.count and flat.size % el.count == 0:
-                table = flat.reshape(el.count, -1)
-                if table.shape[1] == 4 and np.all(table[:, 0] == 3):  # all triangles: the common case
-                    out[el.name] = {el.properties[0].name: table[:, 1:]}
+                rows_table = flat.reshape(el.count, -1)
+                if rows_table.shape[1] == 4 and np.all(rows_table[:, 0] == 3):  # all triangles: the common case
+                    out[el.name] = {el.properties[0].name: rows_table[:, 1:]}
                     continue
         cols: dict[str, list[object]] = {p.name: [] for p in el.properties}
         for i, ln in enumerate(chunk):

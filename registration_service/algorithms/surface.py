@@ -57,7 +57,7 @@ class SurfaceOptions:
         2.0  # the Tukey scale never drops below this many σ_s (efficiency at the Gaussian)
     )
     max_outlier_fraction: float = 0.2
-    max_expected_tre_mm: float = 2.0  # failed above this (at the model centre)
+    max_expected_tre_mm: float = 2.0  # failed above this (worst over the model)
     warn_expected_tre_mm: float = 1.0  # warned above this (worst over the model)
     residual_rms_factor: float = 3.0  # failed if the inlier RMS distance exceeds this x the per-axis noise
     landmark_fail_factor: float = 3.0  # failed if a landmark residual exceeds this x the landmark error
@@ -590,10 +590,11 @@ def _gate(
             warnings.append(
                 f"landmark {worst + 1} residual {value:.2f} mm is large for a {landmark_error:g} mm error"
             )
-    if expected_centre > opts.max_expected_tre_mm:
+    if expected_max > opts.max_expected_tre_mm:
         failed = True
         warnings.append(
-            f"expected TRE {expected_centre:.2f} mm at the model centre exceeds {opts.max_expected_tre_mm:g} mm"
+            f"expected TRE up to {expected_max:.2f} mm on parts of the model (centre {expected_centre:.2f} mm) "
+            f"exceeds {opts.max_expected_tre_mm:g} mm: the points do not pin the bone down"
         )
     elif expected_max > opts.warn_expected_tre_mm:
         warnings.append(

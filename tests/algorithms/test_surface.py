@@ -217,3 +217,17 @@ def test_input_arrays_are_not_modified(femur: PreparedModel) -> None:
     np.testing.assert_array_equal(case.surface, before[0])
     np.testing.assert_array_equal(case.landmarks_measured, before[1])
     assert to_frame(np.eye(4), case.surface).shape == (10, 3)
+
+
+def test_points_on_the_head_alone_do_not_fix_the_pose(femur: PreparedModel) -> None:
+    # The femoral head is nearly a sphere: surface points on it alone leave the rotation about its centre open.
+    rng = np.random.default_rng(22)
+    for _ in range(4):
+        case = make_case(femur, rng, count=20, patch_centre=LANDMARKS[1], patch_radius=15.0)
+        result = register_surface(femur, case.surface, None, None, initial=case.true, restarts="always")
+        assert result.status == "failed"
+        assert result.expected_tre_max_mm > 2.0
+        assert any("do not pin the bone down" in w for w in result.warnings)
+        with_landmarks = _register(femur, case, initial=case.true)
+        assert with_landmarks.status == "ok"
+        assert target_error(femur, with_landmarks.matrix, case.true, femur.vertices).max() < 2.0

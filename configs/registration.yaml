@@ -25,7 +25,8 @@ tip_calibration:
 collection:
   min_frames: 10               # valid frames needed for one averaged point
   window_s: 1.0                # ... within this many seconds
-  max_spread_mm: 0.5           # RMS distance of the frames from their mean; above = moving
+  max_spread_mm: 1.0           # RMS distance of the frames from their mean; above = moving.
+                               # Vicra noise at a 160 mm stylus tip gives about 0.4-0.5 mm.
   timeout_s: 3.0               # how long a Collect* command waits for a still window
   pose_max_age_s: 0.5          # a pose older than this counts as lost
   surface_min_distance_mm: 10  # default spacing for StartSurfaceSampling

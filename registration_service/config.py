@@ -48,7 +48,7 @@ class CollectionSettings:
 
     min_frames: int = 10
     window_s: float = 1.0
-    max_spread_mm: float = 0.5
+    max_spread_mm: float = 1.0
     timeout_s: float = 3.0
     pose_max_age_s: float = 0.5
     surface_min_distance_mm: float = 10.0

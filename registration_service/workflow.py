@@ -573,6 +573,7 @@ class Workflow:
         }
         trial = self.state.copy()
         trial.surface_result = section
+        trial.points_changed_since_registration = False
         table = format_error_table(session_report(trial, self.config))
         stats = section["surface_distance_mm"]
         metadata = {

@@ -112,22 +112,29 @@ def nearest_vertex(surface: Surface, point: FloatArray) -> int:
     return int(np.argmin(np.linalg.norm(surface.vertices - point, axis=1)))
 
 
+def closest_points_on_surface(surface: Surface, points: FloatArray) -> FloatArray:
+    """Exact closest points on the triangle mesh (open3d's RaycastingScene)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(surface.vertices.astype(np.float32)),
+        o3d.core.Tensor(surface.triangles.astype(np.uint32)),
+    )
+    query = o3d.core.Tensor(np.atleast_2d(points).astype(np.float32))
+    closest = scene.compute_closest_points(query)["points"].numpy()
+    return np.asarray(closest, dtype=np.float64).reshape(np.shape(points))
+
+
 def touched_point(
     surface: Surface, planned: FloatArray, error_rms_mm: float, rng: np.random.Generator
 ) -> FloatArray:
-    """Where a surgeon aiming at ``planned`` actually touches: an offset along the surface with the given
-    RMS (3D), brought back onto the bone at the nearest exposed vertex's tangent plane."""
+    """Where a surgeon aiming at ``planned`` actually touches: an offset in the surface's tangent plane with
+    the given RMS (3D), brought back onto the bone at the closest surface point."""
     normal = surface.vertex_normals[nearest_vertex(surface, planned)]
     offset = rng.normal(0.0, error_rms_mm / np.sqrt(2.0), size=3)
     offset -= normal * (offset @ normal)
-    candidate = planned + offset
-    exposed = np.flatnonzero(surface.exposed)
-    near = exposed[np.argsort(np.linalg.norm(surface.vertices[exposed] - candidate, axis=1))[:3]]
-    # project onto the plane through the nearest vertices so the tip sits on the surface
-    base = surface.vertices[near].mean(axis=0)
-    n = surface.vertex_normals[near].mean(axis=0)
-    n /= max(float(np.linalg.norm(n)), 1e-12)
-    return candidate - n * float((candidate - base) @ n)
+    return closest_points_on_surface(surface, planned + offset)
 
 
 def held_out_targets(surface: Surface, used: FloatArray, *, min_distance_mm: float = 2.0) -> FloatArray:

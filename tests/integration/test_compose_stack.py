@@ -4,6 +4,7 @@ whole registration workflow through regctl, checked against the simulator's grou
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import time
@@ -181,9 +182,12 @@ def test_workflow_through_regctl_matches_ground_truth(
         [str(igtl_peers / "igtl_recv_count"), "127.0.0.1", str(port), "0", "--duration-s", "1.5"],
         capture_output=True, text=True, timeout=30,
     )  # fmt: skip
-    lines = [line for line in result.stdout.splitlines() if "TRANSFORM" in line and "ReferenceToRas" in line]
+    lines = [line for line in result.stdout.splitlines() if 'type=TRANSFORM device="ReferenceToRas"' in line]
     assert lines, result.stdout
-    numbers = [float(x) for x in lines[-1].split()[-12:]]
+    assert "crc=ok" in lines[-1], lines[-1]
+    found = re.search(r"m34=(\S+)", lines[-1])
+    assert found, lines[-1]
+    numbers = [float(x) for x in found[1].split(",")]
     np.testing.assert_allclose(np.reshape(numbers, (3, 4)), matrix[:3], atol=1e-3)
 
     # the session directory on the compose volume

@@ -123,7 +123,7 @@ def _utf8(text: str, what: str) -> bytes:
 
 
 def _check_finite(values: np.ndarray, what: str) -> None:
-    if not np.all(np.isfinite(values)):
+    if not np.isfinite(values).all():
         raise IgtlError(f"{what} must be finite numbers (no NaN or infinity)")
 
 
@@ -147,7 +147,8 @@ class TransformBody:
 
     def __post_init__(self) -> None:
         matrix = _readonly_float_array(self.matrix, (4, 4), "TRANSFORM matrix")
-        if not np.array_equal(matrix[3], [0.0, 0.0, 0.0, 1.0]):
+        bottom = matrix[3].tolist()
+        if bottom != [0.0, 0.0, 0.0, 1.0]:
             raise IgtlError("TRANSFORM matrix bottom row must be [0, 0, 0, 1]")
         object.__setattr__(self, "matrix", matrix)
 
@@ -420,6 +421,24 @@ _BODY_FOR_TYPE: dict[str, type] = {
 }
 
 
+_TYPE_CACHE: dict[str, tuple[type, ...]] = {}
+
+
+def _checked_type(type_name: str) -> tuple[type, ...]:
+    """The body classes allowed for a message type, after checking the type name (cached)."""
+    cached = _TYPE_CACHE.get(type_name) if isinstance(type_name, str) else None
+    if cached is not None:
+        return cached
+    if not isinstance(type_name, str) or not 0 < len(type_name) <= TYPE_NAME_SIZE:
+        raise IgtlError(f"message type {type_name!r} must be 1..12 characters")
+    if not all(0x20 < ord(c) < 0x7F for c in type_name):
+        raise IgtlError(f"message type {type_name!r} must be printable ASCII without spaces")
+    expected = _expected_body_types(type_name)
+    if len(_TYPE_CACHE) < 1024:
+        _TYPE_CACHE[type_name] = expected
+    return expected
+
+
 def _expected_body_types(type_name: str) -> tuple[type, ...]:
     expected = _BODY_FOR_TYPE.get(type_name)
     if expected is not None:
@@ -446,14 +465,10 @@ class Message:
     message_id: int = 0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.type, str) or not 0 < len(self.type) <= TYPE_NAME_SIZE:
-            raise IgtlError(f"message type {self.type!r} must be 1..12 characters")
-        if not all(0x20 < ord(c) < 0x7F for c in self.type):
-            raise IgtlError(f"message type {self.type!r} must be printable ASCII without spaces")
+        expected = _checked_type(self.type)
         _utf8(self.device_name, "device name")
         if "\x00" in self.device_name:
             raise IgtlError(f"device name {self.device_name!r} must not contain NUL")
-        expected = _expected_body_types(self.type)
         if not isinstance(self.body, expected):
             names = " or ".join(t.__name__ for t in expected)
             raise IgtlError(f"a {self.type} message needs a {names}, got {type(self.body).__name__}")
@@ -469,8 +484,9 @@ class Message:
         for key, value in metadata.items():
             if not isinstance(key, str) or not isinstance(value, str) or not key:
                 raise IgtlError(f"metadata must map non-empty str keys to str values, got {key!r}: {value!r}")
-            _utf8(key, "metadata key")
-            _utf8(value, "metadata value")
+            if not (key.isascii() and value.isascii()):
+                _utf8(key, "metadata key")
+                _utf8(value, "metadata value")
         object.__setattr__(self, "metadata", metadata)
 
 
@@ -798,8 +814,27 @@ def _decode_content(type_name: str, content: bytes) -> Body:
 # Metadata
 
 
+_METADATA_CACHE: dict[tuple[tuple[str, str], ...], tuple[bytes, bytes]] = {}
+
+
 def _encode_metadata(metadata: Mapping[str, str]) -> tuple[bytes, bytes]:
-    """(metadata header incl. INDEX_COUNT, metadata body); keys in sorted byte order like the C++ library."""
+    """(metadata header incl. INDEX_COUNT, metadata body); keys in sorted byte order like the C++ library.
+
+    Small metadata sets repeat on every frame (TransformStatus/TransformValid), so their encoding is cached.
+    """
+    if len(metadata) > 4:
+        return _encode_metadata_uncached(metadata)
+    key = tuple(metadata.items())
+    cached = _METADATA_CACHE.get(key)
+    if cached is None:
+        cached = _encode_metadata_uncached(metadata)
+        if len(_METADATA_CACHE) >= 256:
+            _METADATA_CACHE.clear()
+        _METADATA_CACHE[key] = cached
+    return cached
+
+
+def _encode_metadata_uncached(metadata: Mapping[str, str]) -> tuple[bytes, bytes]:
     entries = []
     for key, value in metadata.items():
         key_bytes = key.encode("utf-8")

@@ -73,6 +73,7 @@ class ClientConnection(asyncio.Protocol):
         self.stream_dropped = 0
         self._transport: asyncio.Transport | None = None
         self._decoder = MessageDecoder(server.max_body_size)
+        self._staged: list[bytes] = []
         self._reliable: deque[bytes] = deque()
         self._stream: OrderedDict[tuple[str, str], bytes] = OrderedDict()
         self._paused = False
@@ -126,9 +127,21 @@ class ClientConnection(asyncio.Protocol):
             self.stream_dropped += 1
 
     def _write(self, data: bytes) -> None:
-        assert self._transport is not None
-        self._transport.write(data)
+        # Staged and written once per event-loop iteration: a burst (one tracker frame, many names)
+        # becomes one send() system call per client instead of one per message.
+        if not self._staged:
+            self._server._schedule_flush(self)
+        self._staged.append(data)
         self._last_send = self._loop.time()
+
+    def _write_staged(self) -> None:
+        staged = self._staged
+        if not staged:
+            return
+        data = staged[0] if len(staged) == 1 else b"".join(staged)
+        staged.clear()
+        if not self.closed and self._transport is not None:
+            self._transport.write(data)
 
     def _flush(self) -> None:
         while self._reliable and not self._paused and not self.closed:
@@ -149,6 +162,7 @@ class ClientConnection(asyncio.Protocol):
 
     def _mark_closed(self) -> None:
         self.closed = True
+        self._staged.clear()
         self._reliable.clear()
         self._stream.clear()
         self._server._remove(self)
@@ -384,6 +398,9 @@ class IgtlServer:
         self.min_header_version = min_header_version
         self.tcp_user_timeout = tcp_user_timeout
         self._clients: list[ClientConnection] = []
+        self._dirty: list[ClientConnection] = []
+        self._flush_handle: asyncio.Handle | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._server: asyncio.base_events.Server | None = None
         self._housekeeping: asyncio.Task[None] | None = None
 
@@ -401,7 +418,7 @@ class IgtlServer:
     async def start(self) -> None:
         if self._server is not None:
             raise RuntimeError("server already started")
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         self._server = await loop.create_server(
             lambda: ClientConnection(self), self.host, self._requested_port, reuse_address=True
         )
@@ -442,6 +459,18 @@ class IgtlServer:
             if data is None:
                 data = encoded[version] = encode_message(with_header_version(msg, version))
             client.send_stream_bytes(key, data)
+
+    def _schedule_flush(self, client: ClientConnection) -> None:
+        self._dirty.append(client)
+        if self._flush_handle is None:
+            loop = self._loop or asyncio.get_running_loop()
+            self._flush_handle = loop.call_soon(self._flush_dirty)
+
+    def _flush_dirty(self) -> None:
+        self._flush_handle = None
+        dirty, self._dirty = self._dirty, []
+        for client in dirty:
+            client._write_staged()
 
     def _add(self, client: ClientConnection) -> None:
         self._clients.append(client)

@@ -197,6 +197,7 @@ async def test_congested_client_gets_reliable_data_then_newest_stream_per_device
         conn = server.clients[0]
         for i in range(120):  # 7.2 MB: more than the kernel buffers hold, so the socket congests
             conn.send(Message("STRING", f"R{i}", StringBody("y" * 60000)))
+        await asyncio.sleep(0.05)  # written out (one send per loop iteration): the socket is now congested
         for i in range(200):
             server.broadcast(Message("TRANSFORM", "A", TransformBody(_pose(i))))
             server.broadcast(Message("TRANSFORM", "B", TransformBody(_pose(1000 + i))))

@@ -255,45 +255,38 @@ def baseline_sender(port: int, rate_hz: float, clients: int, duration_s: float) 
 
 
 async def _fanout_ours(clients: int) -> tuple[float, int]:
-    from protocols.igtl.server import IgtlServer
+    """TrackerServer.publish (the per-frame path of the running server) fed with synthetic frames."""
     from tracker_server.config import config_from_mapping
-    from tracker_server.publisher import TransformPublisher
     from tracker_server.repository import ToolStatus
+    from tracker_server.server import TrackerServer
     from tracker_server.session import ToolSample, TrackerFrame
 
-    config = config_from_mapping(
-        yaml.safe_load(_bench_config(Path(tempfile.mkdtemp()), "sim://").read_text()), base_dir=ROOT
-    )
-    publisher = TransformPublisher(config)
-    server = IgtlServer("127.0.0.1", 0, queue_size=64)
-    await server.start()
+    raw = yaml.safe_load(_bench_config(Path(tempfile.mkdtemp()), "sim://").read_text())
+    server = TrackerServer(config_from_mapping(raw, base_dir=ROOT))  # the NDI session is not started
+    await server.igtl.start()
     receivers = _receivers(server.port, clients, FANOUT_DURATION_S + 1.0, latency=False)
     loop = asyncio.get_running_loop()
-    while len(server.clients) < clients:
+    while len(server.igtl.clients) < clients:
         await asyncio.sleep(0.01)
     poses = {name: np.eye(4) for name in ("Stylus", "Reference", "Probe")}
     for i, m in enumerate(poses.values()):
         m[:3, 3] = (10.0 * i, 5.0, -900.0)
-    offered = 0
     frame_number = 0
-    cpu0 = time.process_time()
+    cpu0 = time.thread_time()
     start = loop.time()
     while loop.time() - start < FANOUT_DURATION_S:
-        for _ in range(20):
+        for _ in range(10):
             frame_number += 1
             samples = tuple(
                 ToolSample(tool, ToolStatus.OK, matrix, frame_number, 0.1, 0x31)
                 for tool, matrix in poses.items()
             )
-            frame = TrackerFrame(frame_number, samples, 0, time.time(), time.perf_counter())
-            for message in publisher.update(frame):
-                server.broadcast(message)
-                offered += 1
+            server.publish(TrackerFrame(frame_number, samples, 0, time.time(), time.perf_counter()))
         await asyncio.sleep(0)
-    cpu = time.process_time() - cpu0
+    cpu = time.thread_time() - cpu0
     await asyncio.sleep(0.2)
     summaries = await loop.run_in_executor(None, _collect, receivers, 20.0)
-    await server.close()
+    await server.igtl.close()
     delivered = int(sum(s.get("received", 0) for s in summaries))
     return delivered / FANOUT_DURATION_S, int(100 * cpu / FANOUT_DURATION_S)
 
@@ -402,9 +395,9 @@ def run() -> str:
         f"{min(received) / expected:.1%} minimum).",
         "",
         f"Fan-out: TRANSFORM messages delivered per second (sum over receivers) for {FANOUT_DURATION_S:.0f} s; "
-        "ours = TransformPublisher + IgtlServer.broadcast on one asyncio thread (repository look-ups, "
-        "message build, encode once per header version, write per client); baseline = blocking `sendall` of "
-        "pre-encoded bytes.",
+        "ours = `TrackerServer.publish` on one asyncio thread (repository look-ups and chains, encode once "
+        "per header version, write per client; server CPU = that thread's CPU time / wall time); "
+        "baseline = blocking `sendall` of pre-encoded bytes.",
         "",
         "| receivers | tracker-server (msg/s) | server CPU | baseline (msg/s) | ratio | target |",
         "|---|---|---|---|---|---|",

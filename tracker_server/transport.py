@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import select
 import shutil
 import signal
 import subprocess
@@ -80,7 +81,7 @@ class PySerialTransport:
         try:
             if self.url.scheme == "socket":
                 port: serial.SerialBase = serial.serial_for_url(
-                    f"socket://{self.url.host}:{self.url.port}", timeout=0.1, write_timeout=1.0
+                    f"socket://{self.url.host}:{self.url.port}", timeout=0, write_timeout=1.0
                 )
             else:
                 path = self._simulator_pty() if self.url.scheme == "sim" else self.url.path
@@ -91,7 +92,7 @@ class PySerialTransport:
                     parity=serial.PARITY_NONE,
                     stopbits=serial.STOPBITS_ONE,
                     rtscts=False,
-                    timeout=0.1,
+                    timeout=0,
                     write_timeout=1.0,
                     exclusive=True,
                 )
@@ -145,20 +146,20 @@ class PySerialTransport:
             raise TransportError(f"write to {self.description} failed: {exc}") from exc
 
     def read(self, max_bytes: int, timeout_s: float) -> bytes:
-        """Up to ``max_bytes``: waits at most ``timeout_s`` for the first byte, then takes what is there."""
+        """Up to ``max_bytes``: waits at most ``timeout_s`` for the first byte, then takes what is there.
+
+        The port stays non-blocking (timeout 0) and the wait is a ``select``: changing pyserial's timeout
+        per read would reconfigure the tty (tcsetattr) every time.
+        """
         port = self._require()
         try:
-            port.timeout = timeout_s
-            first = port.read(1)
-            if not first:
+            ready, _, _ = select.select([port.fileno()], [], [], max(timeout_s, 0.0))
+            if not ready:
                 if self.url.scheme == "serial" and not os.path.exists(self.url.path):
                     raise TransportError(f"{self.url.path} disappeared (cable unplugged?)")
                 return b""
-            waiting = port.in_waiting
-            if waiting and max_bytes > 1:
-                return first + port.read(min(waiting, max_bytes - 1))
-            return first
-        except (serial.SerialException, OSError) as exc:
+            return bytes(port.read(min(max(port.in_waiting, 1), max_bytes)))
+        except (serial.SerialException, OSError, ValueError) as exc:
             raise TransportError(f"read from {self.description} failed: {exc}") from exc
 
     def discard_input(self) -> None:

@@ -117,12 +117,12 @@ def closest_points_on_surface(surface: Surface, points: FloatArray) -> FloatArra
     """Exact closest points on the triangle mesh (open3d's RaycastingScene)."""
     import open3d as o3d
 
+    tensor: Any = o3d.core.Tensor  # open3d's stubs do not describe numpy input
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
-        o3d.core.Tensor(surface.vertices.astype(np.float32)),
-        o3d.core.Tensor(surface.triangles.astype(np.uint32)),
+        tensor(surface.vertices.astype(np.float32)), tensor(surface.triangles.astype(np.uint32))
     )
-    query = o3d.core.Tensor(np.atleast_2d(points).astype(np.float32))
+    query = tensor(np.atleast_2d(points).astype(np.float32))
     closest = scene.compute_closest_points(query)["points"].numpy()
     return np.asarray(closest, dtype=np.float64).reshape(np.shape(points))
 

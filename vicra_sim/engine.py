@@ -513,7 +513,7 @@ class VicraEngine:
 
     # --- tracking -----------------------------------------------------------------------------------------
     def current_frame(self) -> int:
-        ticks = int((self.clock() - self._frame_epoch) * self.config.rate_hz)
+        ticks = int((self.clock() - self._frame_epoch) * self.config.rate_hz + 1e-6)
         return (self._frame_base + ticks * self.config.frame_increment) & 0xFFFFFFFF
 
     def frame_time(self, frame: int) -> float:

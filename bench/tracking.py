@@ -251,6 +251,48 @@ def baseline_sender(port: int, rate_hz: float, clients: int, duration_s: float) 
         conn.close()
 
 
+def measure_polling(work: Path, seconds: float = 4.0) -> dict[str, float]:
+    """The driver against ``vicra-sim`` at RATE_HZ: BX round trip and the share of device frames seen."""
+    from tracker_server.config import load_config
+    from tracker_server.session import NdiSession
+    from tracker_server.transport import open_transport
+
+    sim = subprocess.Popen(
+        [str(BIN / "vicra-sim"), "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"],
+        stdout=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+    )
+    assert sim.stdout is not None
+    pty = sim.stdout.readline().strip()
+    config = load_config(_bench_config(work, f"serial://{pty}?baud=115200"))
+    frames: list[int] = []
+    session = NdiSession(config, open_transport(config.device.url), lambda f: frames.append(f.frame))
+    round_trips: list[float] = []
+    poll = session.poll
+
+    def timed_poll():  # type: ignore[no-untyped-def]
+        started = time.perf_counter()
+        reply = poll()
+        round_trips.append(time.perf_counter() - started)
+        return reply
+
+    session.poll = timed_poll  # type: ignore[method-assign]
+    try:
+        session.start()
+        time.sleep(seconds)
+        session.stop()
+    finally:
+        _stop(sim)
+    span = frames[-1] - frames[0] + 1 if frames else 0
+    return {
+        "rt_median_ms": 1000 * float(np.median(round_trips)),
+        "rt_p99_ms": 1000 * float(np.percentile(round_trips, 99)),
+        "polls_per_frame": len(round_trips) / max(1, len(frames)),
+        "frames_seen": len(frames) / max(1, span),
+    }
+
+
 # ----------------------------------------------------------------------------- fan-out
 
 
@@ -360,6 +402,7 @@ def run() -> str:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         latency = measure_latency(work)
+        polling = measure_polling(work)
         fanout = []
         for clients in FANOUT_CLIENTS:
             ours, cpu = asyncio.run(_fanout_ours(clients))
@@ -392,7 +435,11 @@ def run() -> str:
         "",
         f"Messages per receiver: {', '.join(map(str, received))} of {expected:.0f} offered by the simulator "
         f"({RATE_HZ} Hz x {len(NAMES)} names x {DURATION_S:.0f} s, receivers start together; "
-        f"{min(received) / expected:.1%} minimum).",
+        f"{min(received) / expected:.1%} minimum). Frames are lost at the simulator, not in the publisher: "
+        f"its BX round trip from the driver is {polling['rt_median_ms']:.2f} ms median / "
+        f"{polling['rt_p99_ms']:.2f} ms p99 against a {1000 / RATE_HZ:.1f} ms frame period on this machine, and "
+        f"the driver saw {polling['frames_seen']:.1%} of the simulator's frame numbers "
+        f"({polling['polls_per_frame']:.2f} polls per frame seen).",
         "",
         f"Fan-out: TRANSFORM messages delivered per second (sum over receivers) for {FANOUT_DURATION_S:.0f} s; "
         "ours = `TrackerServer.publish` on one asyncio thread (repository look-ups and chains, encode once "

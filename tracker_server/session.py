@@ -396,14 +396,15 @@ class NdiSession:
     def track(self) -> None:
         """Poll in step with the device's frame clock and hand on each new frame number once.
 
-        After a new frame the next poll waits 3/4 of a frame period; a poll that finds the same frame
-        number retries after 1/8 period. So each frame is seen about 1/8 period after it exists, at
-        roughly 1.5 polls per frame, without knowing the device's phase.
+        After a new frame the next poll starts 3/4 of a frame period after this one started; a poll that
+        finds the same frame number retries 1/8 period later. So each frame is seen about 1/8 period after
+        it exists, at roughly 1.5 polls per frame, without knowing the device's phase.
         """
         period = 1.0 / self._config.device.rate_hz
         last_frame: int | None = None
         bad_replies = 0
         while not self._stop.is_set():
+            poll_started = time.perf_counter()
             try:
                 reply = self.poll()
                 bad_replies = 0
@@ -426,6 +427,8 @@ class NdiSession:
                 delay = 0.75 * period
             else:
                 delay = 0.125 * period
-            delay -= time.perf_counter() - tracker_frame.reply_end_perf
+            delay -= (
+                time.perf_counter() - poll_started
+            )  # the device samples the frame when the command arrives
             if delay > 0:
                 self._stop.wait(delay)

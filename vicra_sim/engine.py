@@ -312,19 +312,6 @@ class VicraEngine:
             raise _Refusal(0x24)
         return "OKAY"
 
-    def _cmd_sflist(self, command: ParsedCommand) -> str:
-        if len(command.params) != 2:
-            raise _Refusal(0x07)
-        if command.params == "03":
-            # One volume: shape 7 (Vicra pyramid), ten /100 mm parameters, wavelength count 1, 950 nm.
-            v = self.config.volume
-            numbers = [v.near_mm, v.far_mm, v.half_width_x_per_mm * 1000, v.half_width_y_per_mm * 1000]
-            numbers += [0.0] * 6
-            return "17" + "".join(f"{round(x * 100):+07d}" for x in numbers) + "10"
-        if command.params in ("00", "01", "02", "04"):
-            return {"00": "00000000", "01": "0", "02": "6", "04": "0"}[command.params]
-        raise _Refusal(0x23)
-
     def _cmd_phsr(self, command: ParsedCommand) -> str:
         mode = command.params or "00"
         if mode not in ("00", "01", "02", "03", "04"):

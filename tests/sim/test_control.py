@@ -226,3 +226,11 @@ def test_tcp_disconnect_fault(sim_factory: Any) -> None:
     with socket.create_connection((host, int(port)), timeout=2) as s:
         s.sendall(b"INIT:E3A5\r")
         assert s.recv(64) == b"OKAYA896\r"
+
+
+def test_out_of_band_serial_break(tracking_client: Any) -> None:
+    sim, client, _ = tracking_client
+    sim.ok({"cmd": "serial_break"})
+    assert client.read_frame(1.0) == b"RESETBE6F\r"
+    status = sim.ok({"cmd": "status"})
+    assert status["tracking"] is False and status["handles"] == {} and status["initialized"] is False

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -252,7 +253,11 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(f"regctl: {exc}", file=sys.stderr)
         return EXIT_NO_REPLY
-    print(json.dumps(reply) if args.json else format_reply(reply))
+    try:
+        print(json.dumps(reply) if args.json else format_reply(reply), flush=True)
+    except BrokenPipeError:  # e.g. piped into head
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the interpreter's final flush
     return EXIT_OK if reply["ok"] else EXIT_FAIL
 
 

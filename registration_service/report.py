@@ -353,7 +353,7 @@ def _fmt(value: float | None) -> str:
 
 def format_error_table(report: Mapping[str, Any]) -> str:
     """The error table as aligned text for a terminal."""
-    lines = [f"{'quantity':<34}{'mean':>9}{'std':>9}{'rms':>9}{'max':>9}{'min':>9}  (mm)"]
+    lines = [f"{'error (mm)':<34}{'mean':>9}{'STD':>9}{'RMS':>9}{'max':>9}{'min':>9}"]
     for row in error_table(report):
         cells = "".join(f"{row[k]:9.3f}" if row.get(k) is not None else f"{'-':>9}" for k in _STAT_KEYS)
         lines.append(f"{row['name']:<34}{cells}")

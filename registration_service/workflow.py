@@ -212,7 +212,7 @@ class Workflow:
     def set_model_file(self, path: str) -> Outcome:
         from registration_service.io.mesh import load_mesh
 
-        file = Path(path).expanduser()
+        file = Path(path).expanduser().resolve()
         if not file.is_file():
             raise CommandFailed(f"model file not found: {file}")
         try:
@@ -267,7 +267,7 @@ class Workflow:
     def set_planned_file(self, path: str) -> Outcome:
         from registration_service.io.points import load_points
 
-        file = Path(path).expanduser()
+        file = Path(path).expanduser().resolve()
         if not file.is_file():
             raise CommandFailed(f"planned landmarks file not found: {file}")
         try:
@@ -730,10 +730,7 @@ class Workflow:
             else "0",
             "SessionDir": str(self.session.folder) if self.session else "",
         }
-        tools = (
-            f"{state.pointer} {'OK' if pointer.valid else pointer.reason}, "
-            f"{state.reference} {'OK' if reference.valid else reference.reason}"
-        )
+        tools = ", ".join(f"{tool.name} OK" if tool.valid else tool.reason for tool in (pointer, reference))
         return Outcome(
             f"step {state.step}; {len(collected)}/{planned} landmarks, {len(state.surface)} surface points; {tools}",
             metadata,
@@ -747,8 +744,13 @@ class Workflow:
             new = self.store.create(self._defaults())
         except (OSError, RuntimeError) as exc:
             raise CommandFailed(f"could not create a new session: {exc}") from exc
-        # Keep the inputs across sessions: the same patient model and plan are the common case.
+        # Keep the inputs and a pivot calibration across sessions: same patient model, plan and stylus.
         model, planned = old.state.model, old.state.planned
+        pivot = (
+            (old.state.tip_calibration, old.state.pivot_result)
+            if old.state.tip_calibration_source == "pivot"
+            else None
+        )
         try:
             old.close(finished=True)
         except (OSError, RuntimeError) as exc:
@@ -762,6 +764,15 @@ class Workflow:
                 self.set_model(model.vertices, model.triangles, model.source)
             if planned is not None:
                 self.set_planned(list(planned.labels), planned.positions, planned.source)
+            if pivot is not None and pivot[0] is not None:
+                self._commit(
+                    {
+                        "type": "tip_calibration_set",
+                        "matrix": _matrix_list(pivot[0]),
+                        "source": "pivot",
+                        "pivot": pivot[1],
+                    }
+                )
         except CommandFailed as exc:
             logger.error("carrying inputs into the new session: %s", exc)
         self._outputs_changed()

@@ -294,8 +294,10 @@ def test_workflow_matches_ground_truth(stack: Stack, femur: tuple[np.ndarray, Pa
         "ReferenceToRas.h5",
         "CollectedLandmarks.mrk.json",
         "SurfacePoints.mrk.json",
+        "residuals.png",
     ):
         assert (folder / name).is_file(), name
+    assert (folder / "residuals.png").read_bytes().startswith(b"\x89PNG")
 
 
 def test_refusals_change_nothing(stack: Stack, femur: tuple[np.ndarray, Path]) -> None:

@@ -89,6 +89,7 @@ async def test_full_workflow_recovers_ground_truth(
         "ReferenceToRas.h5",
         "CollectedLandmarks.mrk.json",
         "SurfacePoints.mrk.json",
+        "residuals.png",
     ):
         assert (folder / name).is_file(), name
 
@@ -313,6 +314,10 @@ async def test_pivot_calibration_recovers_tip(workflow: Workflow, stylus: Stylus
     assert not reply.ok and "kept" in reply.message
     np.testing.assert_array_equal(workflow.state.tip_calibration, calibrated)
     assert snapshot(workflow) == before
+
+    assert (await run(workflow, "Reset")).ok  # the same stylus: its calibration carries over
+    assert workflow.state.tip_calibration_source == "pivot"
+    np.testing.assert_array_equal(workflow.state.tip_calibration, calibrated)
 
 
 def test_every_contract_command_is_in_the_table() -> None:

@@ -915,7 +915,14 @@ def with_header_version(msg: Message, header_version: int) -> Message:
     """``msg`` re-targeted at another header version (metadata is kept but only sent at v2)."""
     if msg.header_version == header_version:
         return msg
-    return dataclasses.replace(msg, header_version=header_version)
+    if header_version not in (1, 2):
+        raise IgtlError(f"header version {header_version} is not 1 or 2")
+    # A shallow copy: the parts are already validated (re-validating a large POLYDATA is costly).
+    copy = object.__new__(Message)
+    for item in dataclasses.fields(Message):
+        object.__setattr__(copy, item.name, getattr(msg, item.name))
+    object.__setattr__(copy, "header_version", header_version)
+    return copy
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,12 @@ def is_command_message(msg: Message) -> bool:
     return msg.type == "STRING" and msg.device_name.split("_", 1)[0].upper() == "CMD"
 
 
+_XML_FORBIDDEN = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff]")
+
+
 def _escape_attribute(text: str) -> str:
+    """``text`` as an XML attribute value in double quotes; characters XML 1.0 cannot carry become U+FFFD."""
+    text = _XML_FORBIDDEN.sub("\ufffd", text)
     return escape(text, {'"': "&quot;", "\n": "&#10;", "\r": "&#13;", "\t": "&#9;"})
 
 
@@ -171,6 +176,9 @@ def build_reply(request: CommandRequest, result: CommandResult, header_version: 
 
 def build_command_xml(name: str, attributes: Mapping[str, str] | None = None) -> str:
     """``<Command Name="name" key="value" … />`` with every value XML-escaped."""
+    for text in (name, *(attributes or {}).values()):
+        if _XML_FORBIDDEN.search(str(text)):
+            raise IgtlError(f"command text {str(text)!r} holds characters XML cannot carry")
     parts = [f'Name="{_escape_attribute(name)}"']
     for key, value in (attributes or {}).items():
         if key == "Name":
@@ -229,17 +237,21 @@ def parse_command_reply(msg: Message) -> tuple[int, CommandResult]:
     command_id = key[1]
     assert isinstance(msg.body, (CommandBody, StringBody))
     text = msg.body.text
+    metadata = dict(msg.metadata)
     try:
         root = SafeElementTree.fromstring(text)
+        if root.tag != "CommandReply":
+            raise ValueError(f"root is <{root.tag}>, expected <CommandReply>")
+        attributes = dict(root.attrib)
     except (ElementTree.ParseError, DefusedXmlException, ValueError) as exc:
-        raise IgtlError(f"command reply {command_id} is not XML: {exc}") from None
-    if root.tag != "CommandReply":
-        raise IgtlError(f"command reply {command_id} root is <{root.tag}>, expected <CommandReply>")
-    status = root.attrib.get("Status", "")
-    metadata = dict(msg.metadata)
+        # PlusServer does not escape its v3 replies (§3.2); its metadata still says what happened.
+        if "Status" not in metadata:
+            raise IgtlError(f"command reply {command_id} is not a <CommandReply> element: {exc}") from None
+        attributes = {"Status": metadata["Status"]}
+    status = attributes.get("Status", "")
     ok = status == "SUCCESS" and metadata.get("Status", "SUCCESS") == "SUCCESS"
-    error = root.attrib.get("Error", "") or metadata.get("Error", "") or metadata.get("ErrorMessage", "")
-    message = root.attrib.get("Message", metadata.get("Message", ""))
+    error = attributes.get("Error", "") or metadata.get("Error", "") or metadata.get("ErrorMessage", "")
+    message = attributes.get("Message", metadata.get("Message", ""))
     extra = {k: v for k, v in metadata.items() if k not in ("Status", "Message", "Error", "ErrorMessage")}
     return command_id, CommandResult(ok, message, error, extra)
 

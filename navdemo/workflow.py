@@ -127,10 +127,12 @@ class Demo:
         self.say(f"{proc.name} ready (pid {proc.pid}, port {ports}, {waited:.1f} s)")
 
     def start_services(self) -> None:
+        # registration-service (slowest to import) starts at once: it reconnects to tracker-server by itself;
+        # tracker-server starts when the simulator it reads is ready, as compose's depends_on says
         sim = self._start(SIM)
+        registration = self._start(REGISTRATION)
         self._wait_ready(sim)
         tracker = self._start(TRACKER)
-        registration = self._start(REGISTRATION)  # it reconnects to tracker-server by itself
         self._wait_ready(tracker)
         self._wait_ready(registration)
 
@@ -194,7 +196,7 @@ class Demo:
             )
             if opts.landmarks is None:
                 check = regctl.check("CheckPlan")
-                self.say(f"CheckPlan: {check.message}")
+                self.say(f"CheckPlan: {_first_line(check.message)}")
 
             for i, point in enumerate(planned, start=1):
                 touched = planning.touched_point(surface, point, opts.landmark_error_mm, rng)
@@ -204,15 +206,15 @@ class Demo:
                     f"landmark {i}/{len(planned)} {labels[i - 1]}: touched {np.linalg.norm(touched - point):.1f} mm from plan; {message}"
                 )
             outcome = regctl.check("RegisterLandmarks")
-            self.say(f"RegisterLandmarks: {outcome.message}")
+            self.say(f"RegisterLandmarks: {_first_line(outcome.message)}")
 
             points = planning.choose_surface_points(surface, opts.surface_points, rng, avoid=planned)
             for i, point in enumerate(points, start=1):
                 sim.place_tip(point)
-                self._collect(regctl, "CollectSurfacePoint")
-                self.say(f"surface point {i}/{len(points)} collected")
+                message = self._collect(regctl, "CollectSurfacePoint")
+                self.say(f"surface point {i}/{len(points)}: {_first_line(message)}")
             outcome = regctl.check("RegisterSurface")
-            self.say(f"RegisterSurface: {outcome.message}")
+            self.say(f"RegisterSurface: {_first_line(outcome.message)}")
 
             report_reply = regctl.check("GetReport")
             report = _parse_report(report_reply.message, report_reply.reply)
@@ -277,41 +279,41 @@ def _result_matrix(report: dict[str, Any]) -> np.ndarray:
     raise DemoFailure("the report has no registration matrix")
 
 
+def _first_line(text: str) -> str:
+    return text.strip().splitlines()[0] if text.strip() else ""
+
+
 def format_table(result: DemoResult) -> str:
-    """The paper's error table beside the true target error."""
+    """The paper's error table (mean, STD, RMS, max, min) with the true target error beside it."""
     report = result.report
     rows: list[tuple[str, dict[str, float]]] = []
     landmark = report.get("landmark_registration") or {}
     if landmark.get("residuals_mm"):
-        r = np.asarray(landmark["residuals_mm"], dtype=np.float64)
-        rows.append(("landmarks (FRE)", _stats(r)))
+        rows.append(
+            ("landmark residuals (FRE)", _stats(np.asarray(landmark["residuals_mm"], dtype=np.float64)))
+        )
     surface = report.get("surface_registration") or {}
     if isinstance(surface.get("surface_distance_mm"), dict):
         rows.append(
             ("surface points to model", {k: float(v) for k, v in surface["surface_distance_mm"].items()})
         )
-    lines = [
-        "",
-        "Registration error (mm)         mean    STD    RMS    max    min",
-    ]
-    for name, s in rows:
-        lines.append(
-            f"  {name:<28}{s.get('mean', np.nan):6.2f} {s.get('std', np.nan):6.2f} {s.get('rms', np.nan):6.2f}"
-            f" {s.get('max', np.nan):6.2f} {s.get('min', np.nan):6.2f}"
-        )
+    rows.append((f"TRUE target error ({result.targets} pts)", result.true_tre_mm))
+
+    def cell(stats: dict[str, float], key: str) -> str:
+        return f"{stats[key]:7.2f}" if key in stats else "      -"
+
+    lines = ["", f"{'error (mm)':<34}{'mean':>7}{'STD':>7}{'RMS':>7}{'max':>7}{'min':>7}"]
+    for name, stats in rows:
+        lines.append(f"{name:<34}" + "".join(cell(stats, k) for k in ("mean", "std", "rms", "max", "min")))
     if report.get("expected_tre_mm") is not None:
-        lines.append(f"  expected TRE (from the noise model)  {float(report['expected_tre_mm']):.2f}")
-    tre = result.true_tre_mm
-    lines.append(
-        f"True target error at {result.targets} held-out model points: "
-        f"mean {tre['mean']:.2f}  RMS {tre['rms']:.2f}  max {tre['max']:.2f}"
-    )
+        lines.append(f"{'expected TRE (noise model)':<34}{float(report['expected_tre_mm']):7.2f}")
     if surface:
         lines.append(
-            f"ICP: {surface.get('iterations')} iterations, converged {surface.get('converged')}; status {report.get('status')}"
+            f"ICP: {surface.get('iterations')} iterations, converged: {surface.get('converged')}; "
+            f"report status: {report.get('status')}"
         )
     for warning in report.get("warnings") or []:
-        lines.append(f"  warning: {warning}")
+        lines.append(f"warning: {warning}")
     return "\n".join(lines)
 
 

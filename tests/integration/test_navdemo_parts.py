@@ -67,7 +67,21 @@ def test_touched_points_follow_the_requested_error_and_stay_on_the_surface() -> 
     errors = np.linalg.norm(touched - planned, axis=1)
     assert 1.0 < np.sqrt(np.mean(errors**2)) < 2.0
     model = prepare_model(surface.vertices, surface.triangles)
-    assert np.max(surface_distances(model, touched)) < 0.5
+    assert np.max(surface_distances(model, touched)) < 1e-4
+
+
+def test_closest_point_on_surface_is_exact() -> None:
+    from registration_service.algorithms import prepare_model, surface_distances
+
+    surface = _femur()
+    rng = np.random.default_rng(8)
+    queries = surface.vertices[rng.integers(0, len(surface.vertices), 50)] + rng.normal(0.0, 4.0, (50, 3))
+    closest = np.array([planning.closest_point_on_surface(surface, q) for q in queries])
+    model = prepare_model(surface.vertices, surface.triangles)
+    np.testing.assert_allclose(
+        np.linalg.norm(closest - queries, axis=1), surface_distances(model, queries), atol=1e-4
+    )
+    assert np.max(surface_distances(model, closest)) < 1e-4
 
 
 def test_target_errors_against_known_transforms() -> None:

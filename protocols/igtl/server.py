@@ -331,6 +331,12 @@ class ClientConnection(asyncio.Protocol):
                 return
         elif now - self._last_send >= server.keepalive_interval and not self._reliable and not self._stream:
             self._write(_KEEPALIVE_BYTES)
+        if self._reading_paused:
+            # We stopped reading (this client's messages wait for a slow handler): its silence is ours.
+            self._last_receive = now
+            if self._partial_since is not None:
+                self._partial_since = now
+            return
         if server.idle_timeout is not None and now - self._last_receive > server.idle_timeout:
             self.close(f"nothing received for {server.idle_timeout:.2f} s")
             return

@@ -23,7 +23,7 @@ from protocols.igtl import (
 from protocols.igtl.commands import CommandParseError, DuplicateFilter, is_command_message, legacy_command_id
 
 xml_text = st.text(
-    st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00\ufffe\uffff").filter(
+    st.characters(blacklist_categories=["Cs"], blacklist_characters="\x00\ufffe\uffff").filter(
         lambda c: c in "\t\n\r" or ord(c) >= 0x20
     ),
     max_size=30,

@@ -194,3 +194,25 @@ async def test_server_close_disconnects_clients_and_rejects_bad_settings() -> No
             IgtlServer(port=0, **kwargs)  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         IgtlClient("127.0.0.1", 1, backoff_initial=2.0, backoff_max=1.0)
+
+
+async def test_slow_handler_backpressure_does_not_drop_a_busy_client() -> None:
+    """More than the work-queue limit of messages waiting on a slow handler pauses reading, not the client."""
+    release = asyncio.Event()
+    handled: list[str] = []
+
+    async def on_message(conn: ClientConnection, msg: Message) -> None:
+        await release.wait()
+        handled.append(msg.device_name)
+
+    async with IgtlServer(port=0, on_message=on_message, header_timeout=0.2, idle_timeout=0.3) as server:
+        reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+        one = encode_message(Message("STRING", "n", StringBody("z" * 1000)))
+        writer.write(one * 2000)  # 2 MB; the trailing half message below keeps a partial message pending
+        writer.write(one[:500])
+        await asyncio.sleep(1.0)  # longer than header_timeout and idle_timeout
+        assert len(server.clients) == 1, "a client whose reading we paused was dropped"
+        release.set()
+        writer.write(one[500:])
+        await _wait_for(lambda: len(handled) == 2001, timeout=10.0)
+        writer.close()

@@ -33,7 +33,7 @@ pytestmark = pytest.mark.timeout(60)
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 # Text without NUL and without surrogates (which have no UTF-8 form).
-_chars = st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00")
+_chars = st.characters(blacklist_categories=["Cs"], blacklist_characters="\x00")
 text = st.text(_chars, max_size=40)
 ascii_text = st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=40)
 

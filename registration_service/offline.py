@@ -240,6 +240,7 @@ def _run(args: argparse.Namespace) -> int:
         ground_truth=ground_truth,
         landmark_labels=planned.labels,
         tracker_noise_mm=args.noise_mm,
+        landmark_error_mm=args.fle_mm,
     )
     write_report_json(out, report)
     write_error_table_csv(out.with_suffix(".csv"), report)

@@ -206,6 +206,7 @@ def build_report(
     ground_truth: Mapping[str, Any] | None = None,
     landmark_labels: Sequence[str] | None = None,
     tracker_noise_mm: float | None = None,
+    landmark_error_mm: float | None = None,
 ) -> dict[str, Any]:
     """The report dict (JSON-ready). ``status`` defaults to "ok" when every step that ran is ok, else "failed".
 
@@ -257,6 +258,8 @@ def build_report(
     }
     if tracker_noise_mm is not None:
         report["tracker_noise_mm"] = tracker_noise_mm
+    if landmark_error_mm is not None:
+        report["landmark_error_mm"] = landmark_error_mm
     if inputs is not None:
         report["inputs"] = dict(inputs)
     if provenance is not None:

@@ -76,8 +76,17 @@ def render_residual_png(report: Mapping[str, Any], *, tracker_noise_mm: float | 
         )
     else:
         ax_s.text(0.5, 0.5, "no surface points", ha="center", va="center", transform=ax_s.transAxes)
+    fle = report.get("landmark_error_mm")
+    if fle is not None and landmark_res.size:
+        ax_l.axhline(
+            float(fle),
+            color="darkorange",
+            linestyle=":",
+            linewidth=1.2,
+            label=f"landmark error {float(fle):.2f} mm",
+        )
     for ax, values in ((ax_l, landmark_res), (ax_s, surface_res)):
-        if noise is not None:
+        if noise is not None and (ax is ax_s or fle is None):
             ax.axhline(
                 float(noise),
                 color="gray",
@@ -86,6 +95,8 @@ def render_residual_png(report: Mapping[str, Any], *, tracker_noise_mm: float | 
                 label=f"tracker noise {float(noise):.2f} mm",
             )
         top = max([float(values.max()) if values.size else 0.0, float(noise or 0.0), 0.1])
+        if ax is ax_l and fle is not None:
+            top = max(top, float(fle))
         ax.set_ylim(0, 1.35 * top)  # headroom for the legend
         ax.grid(axis="y", alpha=0.3)
     ax_s.set_xlabel("point number")

@@ -182,8 +182,13 @@ def main(argv: list[str] | None = None) -> int:
             encoding="utf-8",
         )
         if options.keep_running:
-            ports = {f"{s}:{p}": local for (s, p), local in demo.network.ports.items()}
-            print(f"Services keep running ({ports}); Ctrl-C to stop.", flush=True)
+            net = demo.network
+            print(
+                f"Services keep running: tracker-server 127.0.0.1:{net.local_port('tracker-server', 18944)} and "
+                f"registration-service 127.0.0.1:{net.local_port('registration-service', 18945)} (OpenIGTLink), "
+                f"vicra-sim control 127.0.0.1:{net.local_port('vicra-sim', 8766)}. Ctrl-C stops them.",
+                flush=True,
+            )
             while True:
                 demo.check_alive()
                 time.sleep(0.5)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SimProcess, TrackerServerProcess, _free_port, stop_process
+from conftest import SIM_CONFIG, SimProcess, TrackerServerProcess, _free_port, stop_process
 
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import Message, TransformBody, encode_message, transform_message
@@ -352,3 +352,35 @@ def test_hostile_clients_do_not_stop_the_stream(igtl_peers: Path, stack) -> None
     assert received >= 0.9 * 3 * RATE_HZ * len(NAMES), summary
     assert "crc_fail=0" in summary
     assert server.proc.poll() is None
+
+
+def test_tx_replies_and_a_device_left_at_115200_are_handled(igtl_peers: Path, tmp_path: Path) -> None:
+    """TX:0801 by config; a tracker-server killed without COMM:00000 leaves the device at 115200, and the
+    next one gets it back through the break path (ndi-capi.md §1, §5.1)."""
+    import yaml
+
+    config = yaml.safe_load(SIM_CONFIG.read_text())
+    config["device"]["tracking_reply"] = "TX"
+    for tool in config["tools"]:
+        tool["rom_file"] = str(SIM_CONFIG.parent / tool["rom_file"])
+    tx_config = tmp_path / "tx.yaml"
+    tx_config.write_text(yaml.safe_dump(config))
+    sim = SimProcess(rate_hz=RATE_HZ)
+    try:
+        first = TrackerServerProcess(sim.url, config=tx_config)
+        wait_streaming(igtl_peers, first.port)
+        code, got = recv_count(igtl_peers, first.port, "0", "--duration-s", "1")
+        assert code == 0 and len(got.transforms("StylusTipToReference")) >= 0.9 * RATE_HZ
+        first.proc.kill()  # no TSTOP, no COMM:00000
+        first.close()
+        second = TrackerServerProcess(sim.url, config=tx_config, extra=("-v",))
+        try:
+            started = time.monotonic()
+            wait_streaming(igtl_peers, second.port)
+            assert time.monotonic() - started < 5
+        finally:
+            log = second.close()
+        assert "Traceback" not in log
+        assert "sending a serial break" in log, log
+    finally:
+        sim.close()

@@ -15,6 +15,7 @@ import contextlib
 import json
 import logging
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -36,7 +37,7 @@ from protocols.igtl.server import ClientConnection, IgtlServer
 from registration_service.commands import execute
 from registration_service.config import ServiceConfig
 from registration_service.poses import PoseBook
-from registration_service.workflow import CommandFailed, Workflow, frame_of
+from registration_service.workflow import CommandFailed, Workflow, frame_of, report_text
 
 logger = logging.getLogger(__name__)
 
@@ -135,6 +136,10 @@ class RegistrationService:
     async def _on_command(self, request: CommandRequest, client: ClientConnection) -> CommandResult:
         logger.debug("command %s %s from %s", request.name, dict(request.attributes), client.peer)
         reply = await execute(self.workflow, request.name, request.attributes)
+        if request.legacy and request.name == "GetReport" and reply.ok:
+            # The legacy reply is one STRING (64 KiB) carrying the report XML-escaped in an attribute.
+            text = report_text(json.loads(reply.message), MAX_STRING_BYTES - 200, escaped=True)
+            reply = replace(reply, message=text)
         if reply.ok:
             return CommandResult(True, reply.message, "", reply.metadata)
         return CommandResult(False, reply.message, reply.message, reply.metadata)
@@ -255,13 +260,7 @@ class RegistrationService:
         frame = {"Frame": frame_of(state.pointer), "Session": state.session_id}
         messages.append(Message("POINT", LANDMARKS_DEVICE, PointBody(landmark_points), now, frame, 2))
         messages.append(Message("POINT", SURFACE_DEVICE, PointBody(surface_points), now, frame, 2))
-        text = json.dumps(workflow.report(), allow_nan=False)
-        if len(text.encode()) > MAX_STRING_BYTES:
-            compact = {
-                k: v for k, v in workflow.report().items() if k not in ("points", "inputs", "provenance")
-            }
-            compact["truncated"] = "points, inputs and provenance left out (STRING limit); see GetReport"
-            text = json.dumps(compact, allow_nan=False)
+        text = report_text(workflow.report(), MAX_STRING_BYTES)
         try:
             messages.append(
                 Message("STRING", REPORT_DEVICE, StringBody(text, best_text_encoding(text)), now, {}, 2)

@@ -824,6 +824,26 @@ def to_jsonable(value: Any) -> Any:
     return str(value)
 
 
+BULKY_REPORT_KEYS = ("points", "inputs", "provenance", "failed_attempts", "plan_check")
+
+
+def report_text(report: dict[str, Any], max_bytes: int | None = None, *, escaped: bool = False) -> str:
+    """The report as JSON text; above ``max_bytes`` (counting XML escaping of quotes when ``escaped``)
+    the bulky sections are left out and the report says so."""
+    text = json.dumps(report, allow_nan=False)
+
+    def size(t: str) -> int:
+        return len(t.encode()) + (5 * t.count('"') if escaped else 0)
+
+    if max_bytes is None or size(text) <= max_bytes:
+        return text
+    compact = {k: v for k, v in report.items() if k not in BULKY_REPORT_KEYS}
+    compact["truncated"] = (
+        f"left out to fit {max_bytes} bytes: {', '.join(BULKY_REPORT_KEYS)}; see the session folder"
+    )
+    return json.dumps(compact, allow_nan=False)
+
+
 def frame_of(pointer: str) -> str:
     """The frame collected points live in: the ``To`` part of the pointer transform name."""
     _, sep, frame = pointer.rpartition("To")

@@ -65,7 +65,7 @@ async def test_full_workflow_recovers_ground_truth(
 
     result = await run(workflow, "RegisterSurface", MaxIterations=50)
     assert result.ok, result.message
-    assert "group,index" in result.metadata["ErrorTable"] or "quantity" in result.metadata["ErrorTable"]
+    assert "surface distance" in result.metadata["ErrorTable"]
     matrix = workflow.state.reference_to_ras
     assert matrix is not None
     mapped = (
@@ -341,3 +341,16 @@ def test_every_contract_command_is_in_the_table() -> None:
         "Reset",
     ]
     assert sorted(COMMANDS) == sorted(contract)
+
+
+def test_report_text_leaves_out_bulk_to_fit() -> None:
+    from registration_service.workflow import report_text
+
+    small = {"status": "ok", "points": {"landmarks": []}}
+    assert json.loads(report_text(small, 5000)) == small
+    big = {"status": "ok", "warnings": ['"quoted"'], "points": {"surface": ["x" * 100] * 100}}
+    fitted = json.loads(report_text(big, 5000))
+    assert "points" not in fitted and fitted["status"] == "ok" and "truncated" in fitted
+    edge = {"status": "ok", "points": ['"'] * 700}  # 2.8 kB of JSON, 6 kB once the quotes are escaped
+    assert "points" in json.loads(report_text(edge, 5000))
+    assert "points" not in json.loads(report_text(edge, 5000, escaped=True))

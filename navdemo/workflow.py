@@ -121,10 +121,12 @@ class Demo:
 
     def _wait_ready(self, proc: ManagedProcess) -> None:
         waited = proc.wait_ready(self.network.healthcheck(proc.name), self.options.ready_timeout_s)
-        ports = ", ".join(
-            f"{port}" for (service, _), port in self.network.ports.items() if service == proc.name
+        ports = " ".join(
+            f"{inside}->{port}"
+            for (service, inside), port in self.network.ports.items()
+            if service == proc.name
         )
-        self.say(f"{proc.name} ready (pid {proc.pid}, port {ports}, {waited:.1f} s)")
+        self.say(f"{proc.name} ready (pid {proc.pid}, ports {ports}, {waited:.1f} s)")
 
     def start_services(self) -> None:
         # registration-service (slowest to import) starts at once: it reconnects to tracker-server by itself;

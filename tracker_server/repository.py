@@ -107,8 +107,13 @@ class TransformRepository:
         self._persistent: set[tuple[str, str]] = set()
         self._paths: dict[tuple[str, str], list[str] | None] = {}
         self._plans: dict[str, list[tuple[tuple[str, str], bool]] | None] = {}
+        self._known: dict[str, tuple[str, str]] = {}  # names set so far -> their edge key
 
     def set_transform(self, name: str, pose: Pose, persistent: bool = False) -> None:
+        known = self._known.get(name)
+        if known is not None and not persistent and known not in self._persistent:
+            self._edges[known] = pose  # the per-frame path: an existing edge gets a new value
+            return
         parts = split_transform_name(name)
         if parts is None:
             raise ValueError(f"{name!r} is not a <From>To<To> transform name")
@@ -121,8 +126,11 @@ class TransformRepository:
                 f"{name!r}: its inverse {target}To{source} is already defined; set that one instead"
             )
         self._edges[(source, target)] = pose
+        self._known[name] = (source, target)
         if persistent:
             self._persistent.add((source, target))
+        else:
+            self._persistent.discard((source, target))
         if new_edge:
             self._neighbours.setdefault(source, set()).add(target)
             self._neighbours.setdefault(target, set()).add(source)

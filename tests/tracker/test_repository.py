@@ -88,3 +88,12 @@ def test_pose_is_a_frozen_value_without_nans() -> None:
     with pytest.raises(ValueError, match="From"):
         _repository().get("Stylus")
     np.testing.assert_allclose(invert_rigid(STYLUS) @ STYLUS, np.eye(4), atol=1e-12)
+
+
+def test_persistence_follows_the_last_update() -> None:
+    repo = _repository()
+    repo.set_transform("StylusTipToStylus", Pose(TIP), persistent=False)
+    assert not repo.is_persistent("StylusTipToStylus")
+    repo.set_transform("StylusTipToStylus", Pose(TIP), persistent=True)
+    assert repo.is_persistent("StylusTipToStylus")
+    np.testing.assert_allclose(repo.get("StylusTipToTracker").matrix, STYLUS @ TIP, atol=1e-9)

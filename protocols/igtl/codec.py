@@ -860,6 +860,8 @@ def _decode_metadata(body: bytes, header_size: int, meta_size: int) -> dict[str,
         if meta_size:
             raise IgtlError("metadata present without a metadata header")
         return {}
+    if header_size < 2 or (header_size - 2) % 8:
+        raise IgtlError(f"metadata header size {header_size} is not 2 + 8 * INDEX_COUNT")
     meta_start = len(body) - header_size - meta_size
     (count,) = struct.unpack_from(">H", body, meta_start)
     if header_size != 2 + 8 * count:
@@ -980,7 +982,10 @@ def decode_body(header: Header, body: bytes, check_crc: bool = True) -> Message:
                 f"v2 sizes do not fit the body: ext {ext_size}, meta header {meta_header_size}, "
                 f"meta {meta_size}, body {len(body)}"
             )
-        metadata = _decode_metadata(body, meta_header_size, meta_size)
+        try:
+            metadata = _decode_metadata(body, meta_header_size, meta_size)
+        except (struct.error, ValueError, OverflowError) as exc:
+            raise IgtlError(f"malformed v2 metadata: {exc}") from None
         content = body[ext_size:content_end]
     return Message(
         header.type,

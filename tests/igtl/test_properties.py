@@ -7,7 +7,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from protocols.igtl import (
@@ -356,3 +356,27 @@ def test_large_polydata_round_trip_is_fast() -> None:
     assert decoded.body == body
     assert len(wire) < decoder.max_body_size
     assert elapsed < 20.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.sampled_from(["STRING", "TRANSFORM", "STATUS", "COMMAND", "POINT", "POLYDATA", "GET_STATUS", "IMAGE"]),
+    st.sampled_from([0, 11, 12, 13, 20]),
+    st.sampled_from([0, 1, 2, 3, 9, 10, 11, 18, 26]),
+    st.sampled_from([0, 1, 2, 7, 16, 40]),
+    st.binary(max_size=80),
+)
+@example("STRING", 12, 1, 0, b"\x00\x03\x00\x02hi")
+def test_v2_framing_fields_fuzzed(
+    type_name: str, ext_size: int, meta_header: int, meta_size: int, rest: bytes
+) -> None:
+    """Small, inconsistent ext-header sizes (the likely bugs) raise IgtlError only."""
+    from protocols.igtl import crc64
+
+    body = struct.pack(">HHII", ext_size, meta_header, meta_size, 0) + rest
+    wire = struct.pack(">H12s20sQQQ", 2, type_name.encode(), b"d", 0, len(body), crc64(body)) + body
+    with contextlib.suppress(IgtlError):
+        decode_message(wire)
+    decoder = MessageDecoder()
+    decoder.feed(wire)
+    assert decoder.messages_decoded + decoder.body_errors == 1

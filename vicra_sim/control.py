@@ -70,6 +70,9 @@ class Controller:
             result: dict[str, Any] = handler(request)
         except (ControlError, SceneError, ValueError) as exc:
             return {"ok": False, "error": str(exc)}
+        except Exception as exc:  # keep serving; the request is refused
+            logger.exception("control request %s failed", cmd)
+            return {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
         logger.info("control %s ok", cmd)
         return {"ok": True, **result}
 

@@ -222,6 +222,9 @@ class VicraEngine:
             reply: bytes | str = handler(command)
         except _Refusal as refusal:
             return frame_reply(f"ERROR{refusal.code:02X}")
+        except Exception:  # a defect must not take the device down: answer "internal system error"
+            logger.exception("command %s failed", command.name)
+            return frame_reply("ERROR1A")
         if isinstance(reply, str):
             return frame_reply(reply)
         return reply
@@ -534,7 +537,9 @@ class VicraEngine:
             if not h.initialized:
                 continue
             if not h.enabled:
-                tools.append(ToolTransform(h.number, HandleStatus.DISABLED))
+                tools.append(
+                    ToolTransform(h.number, HandleStatus.DISABLED, port_status=h.status, frame=frame)
+                )
                 continue
             m = measurements.get(h.number, Measurement(None, None, 0, 0))
             port = h.status | m.volume_bits
@@ -544,7 +549,8 @@ class VicraEngine:
             if reported and m.pose is not None and m.error is not None:
                 q = matrix_to_quaternion(m.pose[:3, :3])
                 t = (float(m.pose[0, 3]), float(m.pose[1, 3]), float(m.pose[2, 3]))
-                tools.append(ToolTransform(h.number, HandleStatus.VALID, q, t, m.error, port, frame))
+                error = min(m.error, 9.9999)  # the widest TX error field
+                tools.append(ToolTransform(h.number, HandleStatus.VALID, q, t, error, port, frame))
             else:
                 tools.append(ToolTransform(h.number, HandleStatus.MISSING, port_status=port, frame=frame))
         return TrackingReply(tuple(tools), 0)

@@ -241,3 +241,32 @@ def test_ndicapy_over_tcp(sim_factory: Any) -> None:
     transform, port_status, _ = out["bx"][out["ph"]]
     assert port_status == 0x31
     _assert_close_pose(_pose(transform), truth["tools"]["Stylus"]["ToTracker"])
+
+
+def client_disabled(path: str) -> dict[str, Any]:
+    import ndicapy
+
+    assert ndicapy.ndiProbe(path) == ndicapy.NDI_OKAY
+    d = ndicapy.ndiOpen(path)
+    ndicapy.ndiCommand(d, "INIT:")
+    handles = []
+    for rom in (STYLUS_ROM, REFERENCE_ROM):
+        ndicapy.ndiCommand(d, "PHRQ:*********1****")
+        ph = ndicapy.ndiGetPHRQHandle(d)
+        ndicapy.ndiPVWRFromFile(d, ph, rom)
+        ndicapy.ndiCommand(d, f"PINIT:{ph:02X}")
+        handles.append(ph)
+    ndicapy.ndiCommand(d, f"PENA:{handles[1]:02X}S")  # the stylus stays initialised but disabled
+    ndicapy.ndiCommand(d, "TSTART:")
+    out = {"tx": _tx_tools(d, handles), "bx": _bx_tools(d, handles)}
+    ndicapy.ndiClose(d)
+    return out
+
+
+def test_initialised_but_disabled_handle(sim: SimProcess) -> None:
+    out = run_client(client_disabled, sim.endpoint)
+    for key in ("tx", "bx"):
+        (stylus, reference) = out[key].values()
+        assert stylus[0] == "DISABLED", key
+        assert isinstance(reference[0], tuple) and reference[1] == 0x31, key
+    assert out["tx"][min(out["tx"])][1] == 0x11  # TX still carries the port status: occupied + initialised

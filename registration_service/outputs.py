@@ -64,7 +64,9 @@ def write_session_outputs(folder: Path, state: SessionState, report: dict[str, A
         else:
             noise = report.get("tracker_noise_mm")
             write_residual_png(
-                folder / PLOT_NAME, report, tracker_noise_mm=float(noise) if isinstance(noise, (int, float)) else None
+                folder / PLOT_NAME,
+                report,
+                tracker_noise_mm=float(noise) if isinstance(noise, (int, float)) else None,
             )
             written.append(folder / PLOT_NAME)
     return written

@@ -277,8 +277,9 @@ class SessionStore:
             try:
                 session = self._open(folder)
             except (JournalError, OSError, ValueError, KeyError) as exc:
-                logger.error("session %s cannot be resumed: %s", folder, exc)
-                continue
+                # Never fall back to an older session: start a fresh one and leave this one for inspection.
+                logger.error("session %s cannot be resumed (%s); starting a new session", folder, exc)
+                break
             if session.state.closed:
                 session.journal.close()
                 break

@@ -622,19 +622,25 @@ class Workflow:
         except RegistrationInputError as exc:
             raise CommandFailed(f"plan check refused: {exc}") from exc
         summary = to_jsonable(result)
+        summary.pop("expected_tre_per_target_mm", None)
+        warnings = [str(w) for w in summary.get("warnings") or []]
+        status = str(summary.get("status", "ok"))
+        metadata = {
+            "ExpectedTRE": _fmt(float(result.expected_tre_mm)),
+            "ExpectedTREMax": _fmt(float(result.expected_tre_max_mm)),
+            "PlanStatus": status,
+            "Warnings": "; ".join(warnings),
+        }
+        text = (
+            f"plan of {len(planned.labels)} landmarks: expected TRE {result.expected_tre_mm:.2f} mm at the model "
+            f"centre, {result.expected_tre_max_mm:.2f} mm worst over the model (FLE {self.config.registration.fle_mm:g} mm)"
+        )
+        if warnings:
+            text += "; " + "; ".join(warnings)
+        if status != "ok":
+            raise CommandFailed(f"plan check failed: {text}", metadata)
         self._commit({"type": "plan_checked", "result": summary})
         self._outputs_changed()
-        metadata = {k: _fmt(v) for k, v in summary.items() if isinstance(v, float)}
-        warnings = summary.get("warnings") or []
-        metadata["Warnings"] = "; ".join(str(w) for w in warnings)
-        status = str(summary.get("status", "ok"))
-        metadata["PlanStatus"] = status
-        numbers = ", ".join(f"{k} {v:.2f}" for k, v in summary.items() if isinstance(v, float))
-        text = f"plan of {len(planned.labels)} landmarks: {numbers}"
-        if warnings:
-            text += "; " + "; ".join(str(w) for w in warnings)
-        if status not in ("ok", "warning"):
-            raise CommandFailed(f"plan check failed: {text}", metadata)
         return Outcome(text, metadata)
 
     # -- pivot calibration -------------------------------------------------------------------

@@ -51,7 +51,7 @@ def check_spread(name: str, points: FloatArray, *, min_spread_mm: float = 1e-3) 
     count = points.shape[0]
     if count >= 2:
         gaps = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
-        gaps[np.tril_indices(count)] = np.inf
+        gaps[np.tri(count, dtype=bool)] = np.inf
         i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
         if gaps[i, j] < min_spread_mm:
             raise RegistrationInputError(

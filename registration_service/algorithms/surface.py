@@ -58,7 +58,8 @@ class SurfaceOptions:
     )
     max_outlier_fraction: float = 0.2
     max_expected_tre_mm: float = 2.0  # failed above this (worst over the model)
-    warn_expected_tre_mm: float = 1.0  # warned above this (worst over the model)
+    # Warned above this (worst over the model): from here an error beyond 2 mm somewhere (2.7x the RMS) is plausible.
+    warn_expected_tre_mm: float = 0.75
     residual_rms_factor: float = 3.0  # failed if the inlier RMS distance exceeds this x the per-axis noise
     landmark_fail_factor: float = 3.0  # failed if a landmark residual exceeds this x the landmark error
     landmark_warn_factor: float = 2.0
@@ -163,7 +164,7 @@ def register_surface(
         opts.kernel_floor_sigmas * sigma_s,
     )
     rotations, translations, iterations, converged = solver.run(rotations, translations, opts, probes)
-    final = solver.evaluate(rotations, translations)
+    final = solver.evaluate(rotations, translations, solver.cached)
     if opts.restarts == "always" or (
         opts.restarts == "auto" and solver.suspicious(final, bool(converged[0]), landmark_error, opts)
     ):
@@ -190,7 +191,10 @@ def register_surface(
 
     information = solver.information(final["jacobian"][best], inliers)
     condition = _scaled_condition(information, model.diameter_mm)
-    covariance = np.asarray(np.linalg.pinv(information), dtype=np.float64)
+    try:
+        covariance = np.asarray(np.linalg.inv(information), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        covariance = np.asarray(np.linalg.pinv(information), dtype=np.float64)
     expected_centre = float(np.sqrt(max(np.trace(covariance[3:, 3:]), 0.0)))
     direction, _ = weakest_direction(covariance)
     expected_max = float(tre_from_covariance(covariance, centre, model.tre_sample).max())
@@ -292,6 +296,9 @@ class _Solver:
         self.sigma_s = sigma_s
         self.robust = robust
         self.scale_floor = scale_floor
+        self.cached: dict[str, FloatArray] | None = (
+            None  # surface terms at the converged pose of a single start
+        )
 
     def _surface_terms(self, rotations: FloatArray, translations: FloatArray) -> dict[str, FloatArray]:
         mapped = np.matmul(self.surface, rotations.transpose(0, 2, 1)) + translations[:, None, :]
@@ -315,7 +322,9 @@ class _Solver:
         jacobian[..., 1] = arm[..., 2] * normals[..., 0] - arm[..., 0] * normals[..., 2]
         jacobian[..., 2] = arm[..., 0] * normals[..., 1] - arm[..., 1] * normals[..., 0]
         jacobian[..., 3:] = normals
-        scale = np.maximum(MAD_TO_SIGMA * np.median(np.abs(residual), axis=1), self.scale_floor)
+        ordered = np.sort(np.abs(residual), axis=1)
+        median = 0.5 * (ordered[:, (points - 1) // 2] + ordered[:, points // 2])
+        scale = np.maximum(MAD_TO_SIGMA * median, self.scale_floor)
         return {
             "residual": residual,
             "distance": distance,
@@ -346,6 +355,7 @@ class _Solver:
         self, rotations: FloatArray, translations: FloatArray, opts: SurfaceOptions, probes: FloatArray
     ) -> tuple[FloatArray, FloatArray, int, NDArray[np.bool_]]:
         """Gauss-Newton with step halving: a step that raised F is retried at half length from where it began."""
+        self.cached = None
         rotations, translations = rotations.copy(), translations.copy()
         count = rotations.shape[0]
         converged = np.zeros(count, dtype=bool)
@@ -403,6 +413,11 @@ class _Solver:
                 (taken[:, 3:] ** 2).sum(axis=1)
             )
             converged[active] = moved < opts.tolerance_mm
+            if count == 1 and converged[0] and not worse[0]:
+                # Converged: keep the pose just evaluated (the last step moved nothing by more than the
+                # tolerance), so its exact closest points serve the quality figures without another query.
+                rotations[0], translations[0] = last_rotations[0], last_translations[0]
+                self.cached = terms
             if iteration == merge_at and count > 1:
                 keep = _distinct(rotations, translations, probes, opts.ambiguity_mm / 4.0)
                 rotations, translations, converged = rotations[keep], translations[keep], converged[keep]
@@ -444,9 +459,11 @@ class _Solver:
         ratio = np.minimum((residual / cut) ** 2, 1.0)
         return np.asarray((np.square(cut) / 3.0) * (1.0 - (1.0 - ratio) ** 3), dtype=np.float64)
 
-    def evaluate(self, rotations: FloatArray, translations: FloatArray) -> dict[str, Any]:
+    def evaluate(
+        self, rotations: FloatArray, translations: FloatArray, cached: dict[str, FloatArray] | None = None
+    ) -> dict[str, Any]:
         """Objective of each pose, with one common kernel cut-off (from the first start) for comparison."""
-        terms = self._surface_terms(rotations, translations)
+        terms = dict(cached) if cached is not None else self._surface_terms(rotations, translations)
         common_cut = float(terms["cut"][0]) if self.robust else np.inf
         residual = terms["residual"]
         objective = self.w_s * self._surface_cost(residual, common_cut).sum(axis=1)

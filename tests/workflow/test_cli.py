@@ -1,0 +1,75 @@
+"""Console scripts: --help, --version, exit code 2 naming what is wrong, port in use."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def run(exe: Path, *args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(exe), *args], capture_output=True, text=True, timeout=timeout, check=False)
+
+
+@pytest.mark.parametrize("script", ["registration-service", "regctl"])
+def test_help_and_version(venv_bin: Path, script: str) -> None:
+    assert run(venv_bin / script, "--help").returncode == 0
+    done = run(venv_bin / script, "--version")
+    assert done.returncode == 0 and "0." in done.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--config", "/nonexistent/registration.yaml"], "--config"),
+        (["--tracker", "host:notaport"], "--tracker"),
+        (["--port", "70000"], "--port"),
+    ],
+)
+def test_service_bad_configuration_exits_2(
+    venv_bin: Path, tmp_path: Path, args: list[str], named: str
+) -> None:
+    done = run(venv_bin / "registration-service", *args, "--session-dir", str(tmp_path))
+    assert done.returncode == 2
+    assert named in done.stderr
+
+
+def test_service_bad_config_key_exits_2(venv_bin: Path, tmp_path: Path) -> None:
+    config = tmp_path / "c.yaml"
+    config.write_text("collection:\n  max_spread_mm: zero\n")
+    done = run(venv_bin / "registration-service", "--config", str(config))
+    assert done.returncode == 2 and "collection.max_spread_mm" in done.stderr
+
+
+def test_service_port_in_use_exits_1(venv_bin: Path, tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        done = run(
+            venv_bin / "registration-service",
+            "--port",
+            str(port),
+            "--tracker",
+            "127.0.0.1:1",
+            "--session-dir",
+            str(tmp_path),
+        )
+    assert done.returncode == 1 and "cannot serve" in done.stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["CollectLandmark", "Index"],
+        ["--port", "0", "GetStatus"],
+        ["--timeout", "-1", "GetStatus"],
+        ["GetStatus", "Name=X"],
+    ],
+)
+def test_regctl_bad_usage_exits_2(venv_bin: Path, args: list[str]) -> None:
+    assert run(venv_bin / "regctl", *args).returncode == 2

@@ -207,8 +207,12 @@ def main(argv: list[str] | None = None) -> int:
         print("navdemo: interrupted; stopping the services", file=sys.stderr)
         return 130
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        # a second Ctrl-C or SIGTERM must not interrupt the clean-up
+        previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         demo.stop_services()
+        signal.signal(signal.SIGINT, previous_int)
+        signal.signal(signal.SIGTERM, previous)
         print(
             f"navdemo: logs in {options.out / 'logs'}", file=sys.stderr
         ) if not args.print_commands else None

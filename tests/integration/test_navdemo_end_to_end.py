@@ -68,7 +68,7 @@ def test_navdemo_succeeds_and_writes_the_session(venv_bin: Path, tmp_path: Path)
     assert not _left_behind(summary["commands"])
 
 
-def test_navdemo_stops_every_service_on_sigterm(venv_bin: Path, tmp_path: Path) -> None:
+def test_navdemo_stops_every_service_on_signals(venv_bin: Path, tmp_path: Path) -> None:
     out = tmp_path / "demo"
     proc = subprocess.Popen(
         [str(venv_bin / "navdemo"), "--out", str(out)],
@@ -86,8 +86,12 @@ def test_navdemo_stops_every_service_on_sigterm(venv_bin: Path, tmp_path: Path) 
     running_before = [c for c in _cmdlines() if str(out) in " ".join(c)]
     assert running_before, "registration-service should be running with --session-dir under --out"
     proc.send_signal(signal.SIGTERM)
+    time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)  # an impatient second signal must not break the clean-up
     code = proc.wait(timeout=20)
     assert code == 130
+    assert proc.stderr is not None
+    assert "Traceback" not in proc.stderr.read()
     time.sleep(0.2)
     assert not [c for c in _cmdlines() if str(out) in " ".join(c)]
 

@@ -9,6 +9,7 @@ in-memory state), so a refused or failed operation leaves the session exactly as
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import logging
 import time
@@ -41,6 +42,8 @@ from registration_service.session import (
 logger = logging.getLogger(__name__)
 
 MAX_MODEL_VERTICES = 2_000_000
+PREPARED_CACHE_SIZE = 3
+_PREPARED_MODELS: dict[str, Any] = {}
 MAX_PLANNED_LANDMARKS = 200
 
 
@@ -251,10 +254,22 @@ class Workflow:
     def _prepare(self, vertices: np.ndarray, triangles: np.ndarray, source: str) -> Any:
         from registration_service.algorithms import RegistrationInputError, prepare_model
 
+        key = hashlib.sha256(
+            np.ascontiguousarray(vertices, dtype=float).tobytes()
+            + np.ascontiguousarray(triangles, dtype=np.int64).tobytes()
+        ).hexdigest()
+        cached = _PREPARED_MODELS.get(key)
+        if cached is not None:
+            return cached
         try:
-            return prepare_model(vertices, triangles)
+            prepared = prepare_model(vertices, triangles)
         except RegistrationInputError as exc:
             raise CommandFailed(f"model from {source} cannot be used: {exc}") from exc
+        # The same model comes back on Reset and on every re-push from Slicer: keep the last few.
+        while len(_PREPARED_MODELS) >= PREPARED_CACHE_SIZE:
+            _PREPARED_MODELS.pop(next(iter(_PREPARED_MODELS)))
+        _PREPARED_MODELS[key] = prepared
+        return prepared
 
     def prepared_model(self) -> Any:
         model = self.state.model

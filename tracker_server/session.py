@@ -178,30 +178,34 @@ class NdiSession:
     def run(self) -> None:
         """Connect, track, and reconnect with capped exponential back-off until :meth:`stop`."""
         backoff = BACKOFF_MIN_S
-        attempt_failed = False
+        failing = False
         try:
             while not self._stop.is_set():
                 try:
                     self._set_state("connecting")
                     self.connect()
-                    if attempt_failed:
+                    if failing:
                         logger.info("tracker connection restored on %s", self._transport.url.text)
-                    attempt_failed = False
+                    failing = False
                     backoff = BACKOFF_MIN_S
                     self._set_state("tracking")
                     self.track()
-                except (TransportError, NdiProtocolError, SessionError) as exc:
+                    continue
+                except (TransportError, NdiProtocolError, SessionError, ValueError) as exc:
                     self.last_error = str(exc)
-                    if not attempt_failed:
-                        logger.warning("tracker: %s; reconnecting", exc)
-                    else:
+                    if failing:
                         logger.debug("tracker reconnect failed: %s", exc)
-                    attempt_failed = True
-                    self.reconnects += 1
-                    self._set_state("reconnecting", str(exc))
-                    self._close_port()
-                    self._stop.wait(backoff)
-                    backoff = min(backoff * 2, BACKOFF_MAX_S)
+                    else:
+                        logger.warning("tracker: %s; reconnecting", exc)
+                except Exception as exc:  # a bug must not silently end tracking: log it and start over
+                    logger.exception("unexpected error in the tracker session")
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+                failing = True
+                self.reconnects += 1
+                self._set_state("reconnecting", self.last_error)
+                self._close_port()
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, BACKOFF_MAX_S)
         finally:
             self.shutdown()
 

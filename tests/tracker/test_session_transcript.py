@@ -172,3 +172,26 @@ def test_device_url_parsing() -> None:
     assert (tcp.host, tcp.port, tcp.is_serial) == ("10.0.0.5", 8765, False)
     sim = parse_device_url("sim://?rate_hz=250&seed=3")
     assert sim.sim_args == ("--rate-hz", "250", "--seed", "3")
+
+
+def test_unexpected_error_restarts_the_session_instead_of_ending_it(rom_dir: Path) -> None:
+    config = _config(rom_dir, "socket://127.0.0.1:8765")
+    peer = ScriptedNdiPeer(config.device.url, main_types=[2, 1])
+    peer._after_break = True
+    frames: list[TrackerFrame] = []
+    done = threading.Event()
+
+    def on_frame(frame: TrackerFrame) -> None:
+        frames.append(frame)
+        if len(frames) == 1:
+            raise RuntimeError("boom")
+        if len(frames) >= 3:
+            done.set()
+
+    session = NdiSession(config, peer, on_frame=on_frame)
+    session.start()
+    assert done.wait(5)
+    session.stop()
+    assert session.reconnects >= 1
+    assert "RuntimeError: boom" in session.last_error
+    assert len([line for line in peer.written if line.startswith(b"INIT")]) >= 2

@@ -92,11 +92,11 @@ class Controller:
         return {}
 
     def _do_move_reference(self, request: dict[str, Any]) -> dict[str, Any]:
-        self.engine.scene.move_reference(_field(request, "matrix"), self._now())
+        self.engine.scene.move_reference(_field(request, "matrix"))
         return {}
 
     def _do_move_tool(self, request: dict[str, Any]) -> dict[str, Any]:
-        self.engine.scene.move_tool(_tool(request, self.engine), _field(request, "matrix"), self._now())
+        self.engine.scene.move_tool(_tool(request, self.engine), _field(request, "matrix"))
         return {}
 
     def _do_pivot(self, request: dict[str, Any]) -> dict[str, Any]:

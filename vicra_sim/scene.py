@@ -56,6 +56,7 @@ class Pivot:
     angle_deg: float
     period_s: float
     start_s: float
+    tip_in_stylus: np.ndarray
 
     def pose(self, t: float) -> np.ndarray:
         phase = 2 * math.pi * (t - self.start_s) / self.period_s
@@ -63,8 +64,7 @@ class Pivot:
         v = self.base_rotation[:, 1]
         axis = math.cos(phase) * u + math.sin(phase) * v
         r = rotation_about(axis, self.angle_deg) @ self.base_rotation
-        tip_local = STYLUS_TIP_TO_STYLUS[:3, 3]
-        return rigid(r, self.tip_in_tracker - r @ tip_local)
+        return rigid(r, self.tip_in_tracker - r @ self.tip_in_stylus)
 
 
 @dataclass
@@ -119,15 +119,16 @@ class Scene:
     def set_visible(self, name: str, visible: bool) -> None:
         self.tool(name).visible = visible
 
-    def move_tool(self, name: str, matrix: np.ndarray, t: float) -> None:
+    def move_tool(self, name: str, matrix: object) -> None:
         state = self.tool(name)
         m = _checked_matrix(matrix)
         state.pose, state.pivot = m, None
 
-    def move_reference(self, matrix: np.ndarray, t: float) -> None:
-        self.move_tool("Reference", matrix, t)
+    def move_reference(self, matrix: object) -> None:
+        """The patient moves: the reference and the phantom attached to it."""
+        self.move_tool("Reference", matrix)
 
-    def stylus_pose_for_tip(self, point_ras: np.ndarray, t: float, check_surface: bool = True) -> np.ndarray:
+    def stylus_pose_for_tip(self, point_ras: object, t: float, check_surface: bool = True) -> np.ndarray:
         """StylusToTracker with the tip on ``point_ras``, the stylus along the outward surface normal,
         tilted towards the sensor where needed so that its markers stay in view."""
         p = _checked_point(point_ras)
@@ -146,20 +147,21 @@ class Scene:
         tip_local = self.stylus_tip_to_stylus[:3, 3]
         return rigid(rotation, tip - rotation @ tip_local)
 
-    def place_tip(self, point_ras: np.ndarray, t: float) -> np.ndarray:
+    def place_tip(self, point_ras: object, t: float) -> np.ndarray:
         pose = self.stylus_pose_for_tip(point_ras, t)
         stylus = self.tool("Stylus")
         stylus.pose, stylus.pivot = pose, None
         return pose
 
-    def start_pivot(self, center_ras: np.ndarray, angle_deg: float, period_s: float, t: float) -> None:
+    def start_pivot(self, center_ras: object, angle_deg: float, period_s: float, t: float) -> None:
         if not (0.0 < angle_deg <= 60.0) or not math.isfinite(angle_deg):
             raise SceneError(f"angle_deg must be in (0, 60], got {angle_deg}")
         if not (0.2 <= period_s <= 600.0):
             raise SceneError(f"period_s must be in [0.2, 600], got {period_s}")
         base = self.stylus_pose_for_tip(center_ras, t, check_surface=False)
         tip = apply(base, self.stylus_tip_to_stylus[:3, 3])
-        self.tool("Stylus").pivot = Pivot(tip, base[:3, :3], angle_deg, period_s, t)
+        tip_in_stylus = np.array(self.stylus_tip_to_stylus[:3, 3])
+        self.tool("Stylus").pivot = Pivot(tip, base[:3, :3], angle_deg, period_s, t, tip_in_stylus)
 
 
 def _tilt_towards(axis: np.ndarray, target: np.ndarray, max_facing_deg: float) -> np.ndarray:

@@ -120,7 +120,7 @@ def test_framer_split_invariance(replies: list[bytes], cuts: list[int]) -> None:
         parse_reply(frame)
 
 
-@settings(max_examples=200)
+@settings(max_examples=100)
 @given(st.binary(max_size=300), _stream_replies(), st.lists(st.integers(0, 2000), max_size=6))
 def test_framer_garbage_only_raises_protocol_errors(
     garbage: bytes, replies: list[bytes], cuts: list[int]

@@ -225,11 +225,11 @@ def test_disabled_and_volume_flags(engine: VicraEngine, clock: Clock) -> None:
     # One stylus marker beyond the side of the pyramid: partially out of volume, still tracked.
     pose = np.array(DEFAULT_STYLUS_TO_TRACKER)
     pose[:3, 3] = [500.0, 0.0, -1276.0]
-    engine.scene.move_tool("Stylus", pose, clock.now)
+    engine.scene.move_tool("Stylus", pose)
     away = np.eye(4)
     away[:3, :3] = rotation_about((0, 1, 0), 90)  # marker normals (tool +x) point away from the sensor
     away[:3, 3] = [0.0, 0.0, -1000.0]
-    engine.scene.move_tool("Reference", away, 0)
+    engine.scene.move_tool("Reference", away)
     clock.now += 0.05
     reply = parse_bx(cmd(engine, "BX", "0801"))
     s, r, t = (reply.tool(h) for h in (stylus, reference, tool))
@@ -238,7 +238,7 @@ def test_disabled_and_volume_flags(engine: VicraEngine, clock: Clock) -> None:
     assert r is not None and r.status is HandleStatus.MISSING
     assert t is not None and t.status is HandleStatus.DISABLED
     pose[:3, 3] = [0.0, 0.0, -2000.0]
-    engine.scene.move_tool("Stylus", pose, clock.now)
+    engine.scene.move_tool("Stylus", pose)
     clock.now += 0.05
     assert parse_bx(cmd(engine, "BX", "0801")).tool(stylus).port_status & PORT_OUT_OF_VOLUME  # type: ignore[union-attr]
     assert parse_bx(cmd(engine, "BX", "0001")).tool(stylus).status is HandleStatus.MISSING  # type: ignore[union-attr]

@@ -321,3 +321,39 @@ def test_ply_reader_rejects_bad_files(tmp_path: Path) -> None:
     assert np.allclose(tri.vertex_normals, [[0, 0, 1]] * 3)
     assert tri.distance_to_surface(np.array([0.25, 0.25, 2.0])) == pytest.approx(2.0)
     assert tri.distance_to_surface(np.array([2.0, 0.0, 0.0])) == pytest.approx(1.0)
+
+
+def test_tools_are_recognised_by_part_number_then_main_type(engine: VicraEngine) -> None:
+    from protocols.ndi import MAIN_TYPE_POINTER, MAIN_TYPE_REFERENCE, ToolDefinition
+
+    other_pointer = build_rom(
+        ToolDefinition(
+            markers=np.array([[0.0, 0, 0], [0, 0, 50], [0, 30, 95], [0, -20, 140]]),
+            main_type=MAIN_TYPE_POINTER,
+            part_number="OTHER-PTR",
+        )
+    )
+    other_reference = build_rom(
+        ToolDefinition(
+            markers=np.array([[0.0, 0, 0], [0, 35, 30], [0, 0, 90], [0, -40, 45]]),
+            main_type=MAIN_TYPE_REFERENCE,
+            part_number="OTHER-REF",
+        )
+    )
+    text(engine, "INIT")
+    handles = {}
+    for label, rom in (("tool", TOOL_ROM), ("pointer", other_pointer), ("reference", other_reference)):
+        h = load(engine, rom)
+        assert text(engine, "PINIT", f"{h:02X}") == "OkayReply"
+        handles[label] = f"{h:02X}"
+    status = engine.status()["handles"]
+    assert isinstance(status, dict)
+    assert {label: status[h]["tool"] for label, h in handles.items()} == {
+        "tool": "Tool",
+        "pointer": "Stylus",
+        "reference": "Reference",
+    }
+    # A second pointer finds its scene tool taken (and Tool is taken too): it is tracked as nothing.
+    h = load(engine, STYLUS_ROM)
+    text(engine, "PINIT", f"{h:02X}")
+    assert engine.status()["handles"][f"{h:02X}"]["tool"] is None  # type: ignore[index]

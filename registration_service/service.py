@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import (
     IgtlError,
     Message,
@@ -37,6 +36,7 @@ from protocols.igtl.server import ClientConnection, IgtlServer
 from registration_service.commands import execute
 from registration_service.config import ServiceConfig
 from registration_service.poses import PoseBook
+from registration_service.subscriber import TrackerSubscriber
 from registration_service.workflow import CommandFailed, Workflow, frame_of, report_text
 
 logger = logging.getLogger(__name__)
@@ -76,14 +76,8 @@ class RegistrationService:
         self.config = config
         self.poses = PoseBook(config.collection.pose_max_age_s)
         self.workflow = Workflow(config, self.poses)
-        self.tracker = IgtlClient(
-            config.tracker.host,
-            config.tracker.port,
-            on_message=self._on_tracker_message,
-            on_connect=self._on_tracker_connect,
-            on_disconnect=self._on_tracker_disconnect,
-            send_v2_hello=True,
-        )
+        self.tracker = TrackerSubscriber(config.tracker, self.poses)
+        self.workflow.tracker_connected = lambda: self.tracker.connected
         self.server = IgtlServer(
             config.server.host,
             config.server.port,
@@ -116,21 +110,6 @@ class RegistrationService:
         await self.tracker.close()
         await self.server.close()
         self.workflow.close()
-
-    # -- tracker side ------------------------------------------------------------------------
-    def _on_tracker_connect(self) -> None:
-        self.workflow.tracker_connected = True
-
-    def _on_tracker_disconnect(self) -> None:
-        self.workflow.tracker_connected = False
-        logger.warning("tracker-server connection lost; reconnecting")
-
-    def _on_tracker_message(self, msg: Message) -> None:
-        if msg.type != "TRANSFORM" or not isinstance(msg.body, TransformBody):
-            return
-        status = msg.metadata.get("TransformStatus", "OK")
-        valid = msg.metadata.get("TransformValid", "1") != "0"
-        self.poses.update(msg.device_name, np.asarray(msg.body.matrix), status, valid, time.monotonic())
 
     # -- client side -------------------------------------------------------------------------
     async def _on_command(self, request: CommandRequest, client: ClientConnection) -> CommandResult:

@@ -122,7 +122,7 @@ class Workflow:
         self._sampling_min_distance: float | None = None
         self._pivot: PivotRecorder | None = None
         self._lock = asyncio.Lock()
-        self.tracker_connected = False
+        self.tracker_connected: Callable[[], bool] = lambda: False
         poses.add_listener(self._on_pose)
 
     # -- life cycle --------------------------------------------------------------------------
@@ -736,7 +736,7 @@ class Workflow:
             "PointerValid": "1" if pointer.valid else "0",
             "Reference": state.reference,
             "ReferenceValid": "1" if reference.valid else "0",
-            "TrackerConnected": "1" if self.tracker_connected else "0",
+            "TrackerConnected": "1" if self.tracker_connected() else "0",
             "ToolsSeen": ",".join(self.poses.names()),
             "PlannedLandmarks": str(planned),
             "Landmarks": str(len(collected)),

@@ -22,7 +22,7 @@ from navdemo.compose import COMPOSE_FILE, ComposeError, load_compose
 from navdemo.processes import ServiceStartError
 from navdemo.regctl import RegctlError
 from navdemo.simcontrol import SimControlError
-from navdemo.workflow import SERVICE_ORDER, Demo, DemoFailure, DemoOptions, format_table
+from navdemo.workflow import SERVICE_ORDER, Demo, DemoFailure, DemoOptions, InputError, format_table
 
 logger = logging.getLogger(__name__)
 
@@ -155,10 +155,15 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(demo.commands, indent=2))
         return EXIT_OK
 
+    demo.say(f"navdemo {_version()}: output in {options.out}")
+    try:
+        demo.prepare_inputs()  # before anything is written or started
+    except InputError as exc:
+        print(f"navdemo: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     options.out.mkdir(parents=True, exist_ok=True)
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        demo.say(f"navdemo {_version()}: output in {options.out}")
         demo.start_services()
         result = demo.run_workflow()
         print(format_table(result))

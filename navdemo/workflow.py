@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from navdemo.compose import PROJECT_ROOT, ComposeProject, LocalNetwork, option_v
 from navdemo.processes import ManagedProcess
 from navdemo.regctl import Regctl, RegctlError
 from navdemo.simcontrol import SimControl
+
+if TYPE_CHECKING:
+    from registration_service.io.points import PointSet
 
 logger = logging.getLogger(__name__)
 
@@ -31,6 +34,10 @@ SESSIONS_VOLUME = "sessions"
 
 class DemoFailure(RuntimeError):
     """A step of the workflow failed; the message says which and why."""
+
+
+class InputError(ValueError):
+    """A model or landmark file navdemo was given cannot be used."""
 
 
 @dataclass(frozen=True)
@@ -63,14 +70,33 @@ def service_commands(
     project: ComposeProject, network: LocalNetwork, options: DemoOptions
 ) -> dict[str, list[str]]:
     """The compose commands rewritten for this host, plus navdemo's documented overrides: the simulator's
-    --seed (and --model when one is given) and the registration service's --session-dir (under --out)."""
+    --seed, its --model when a model is given (the phantom copy, see ``phantom_path``) and the registration
+    service's --session-dir (under --out)."""
     commands = {name: network.command(name) for name in SERVICE_ORDER}
     commands[SIM] = with_option(commands[SIM], "--seed", str(options.seed))
     if options.model is not None:
-        commands[SIM] = with_option(commands[SIM], "--model", str(options.model))
+        commands[SIM] = with_option(commands[SIM], "--model", str(phantom_path(options)))
     if option_value(commands[REGISTRATION], "--session-dir") is None:
         commands[REGISTRATION] = with_option(commands[REGISTRATION], "--session-dir", str(options.out))
     return commands
+
+
+def phantom_path(options: DemoOptions) -> Path:
+    """The simulator reads PLY in model RAS only; a given model (any format, LPS or RAS) is handed to it as
+    a PLY of the RAS surface the registration service reads from the same file, so both see one bone."""
+    return options.out / "phantom.ply"
+
+
+def write_phantom_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = (
+        "ply\nformat ascii 1.0\ncomment SPACE=RAS\n"
+        f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    rows = [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
+    rows += [f"3 {a} {b} {c}" for a, b, c in triangles]
+    path.write_text(header + "\n".join(rows) + "\n", encoding="ascii")
 
 
 def bundled_model() -> Path:
@@ -99,6 +125,9 @@ class Demo:
             standard_ports=options.standard_ports,
         )
         self.processes: list[ManagedProcess] = []
+        self.model_path = options.model or bundled_model()
+        self.surface: planning.Surface | None = None
+        self.plan: PointSet | None = None
         self.commands = service_commands(project, self.network, options)
 
     def say(self, text: str) -> None:
@@ -127,6 +156,31 @@ class Demo:
             if service == proc.name
         )
         self.say(f"{proc.name} ready (pid {proc.pid}, ports {ports}, {waited:.1f} s)")
+
+    def prepare_inputs(self) -> None:
+        """Load the model and the plan (and write the simulator's phantom copy) before anything starts;
+        raises InputError naming the file and the problem."""
+        from registration_service.io.mesh import MeshFormatError, load_mesh
+        from registration_service.io.points import PointFormatError, load_points
+
+        self.model_path = self.options.model or bundled_model()
+        try:
+            mesh = load_mesh(self.model_path)
+            if self.options.landmarks is not None:
+                self.plan = load_points(self.options.landmarks)
+                if len(self.plan) < 3:
+                    raise PointFormatError(
+                        f"{self.options.landmarks}: {len(self.plan)} landmarks; need at least 3"
+                    )
+        except (MeshFormatError, PointFormatError) as exc:
+            raise InputError(str(exc)) from None
+        self.surface = planning.prepare_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+        if self.options.model is not None:
+            write_phantom_ply(phantom_path(self.options), self.surface.vertices, self.surface.triangles)
+        space = f"{mesh.source_space}{'' if mesh.space_declared else ' (assumed)'}"
+        self.say(
+            f"model {self.model_path.name}: {len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles, {space}"
+        )
 
     def start_services(self) -> None:
         # registration-service (slowest to import) starts at once: it reconnects to tracker-server by itself;
@@ -168,25 +222,22 @@ class Demo:
         raise DemoFailure(f"{command} {attributes or ''} kept failing: {last}")
 
     def run_workflow(self) -> DemoResult:
-        from registration_service.io.mesh import load_mesh
-        from registration_service.io.points import load_points, write_markups_json
+        from registration_service.io.points import write_markups_json
 
         opts = self.options
         rng = np.random.default_rng(opts.seed)
-        model_path = opts.model or bundled_model()
-        mesh = load_mesh(model_path)
-        surface = planning.prepare_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
-        if opts.landmarks is not None:
-            plan = load_points(opts.landmarks)
-            planned = np.asarray(plan.positions, dtype=np.float64)
-            labels = list(plan.labels)
+        model_path, surface = self.model_path, self.surface
+        if surface is None:
+            raise DemoFailure("prepare_inputs() must run first")
+        if opts.landmarks is not None and self.plan is not None:
+            planned = np.asarray(self.plan.positions, dtype=np.float64)
+            labels = list(self.plan.labels)
             plan_path = opts.landmarks
         else:
             planned = planning.choose_landmarks(surface, opts.landmark_count, rng)
             labels = [f"L-{i + 1}" for i in range(len(planned))]
             plan_path = opts.out / "PlannedLandmarks.mrk.json"
             write_markups_json(plan_path, labels, planned, name="PlannedLandmarks")
-        self.say(f"model {model_path.name}: {len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles")
 
         regctl = self._regctl()
         host, port = self.network.endpoint(SIM, SIM_CONTROL_PORT)

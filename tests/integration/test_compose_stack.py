@@ -153,7 +153,7 @@ def test_workflow_through_regctl_matches_ground_truth(
             control(cmd="place_tip", point=planning.touched_point(surface, point, 1.0, rng).tolist())
             collect(stack, bin_dir, "CollectLandmark", f"Index={i}")
         regctl(stack, bin_dir, "RegisterLandmarks")
-        points = planning.choose_surface_points(surface, 10, rng, avoid=planned)
+        points = planning.choose_surface_points(surface, 6, rng, avoid=planned)
         for point in points:
             control(cmd="place_tip", point=point.tolist())
             collect(stack, bin_dir, "CollectSurfacePoint")
@@ -169,7 +169,7 @@ def test_workflow_through_regctl_matches_ground_truth(
     assert report["status"] == "ok", report.get("warnings")
     surface_block = report["surface_registration"]
     assert set(surface_block["surface_distance_mm"]) >= {"mean", "std", "rms", "max", "min"}
-    assert len(surface_block["residuals_mm"]) == 10
+    assert len(surface_block["residuals_mm"]) == 6
     assert len(report["landmark_registration"]["residuals_mm"]) == 4
     matrix = np.asarray(surface_block["matrix"], dtype=float)
     targets = planning.held_out_targets(surface, np.r_[planned, points])

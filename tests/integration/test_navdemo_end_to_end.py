@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -122,3 +124,59 @@ def test_a_wrong_option_in_the_compose_file_fails_the_stack(venv_bin: Path, tmp_
     assert result.returncode == 3, result.stdout + result.stderr
     assert "tracker-server exited with code 2" in result.stderr
     assert os.path.isdir(tmp_path / "o" / "logs")
+
+
+def _write_lps_stl(path: Path, vertices_ras: np.ndarray, triangles: np.ndarray) -> None:
+    """A binary STL as Slicer writes it: LPS coordinates, SPACE=LPS in the 80-byte header."""
+    lps = vertices_ras * np.array([-1.0, -1.0, 1.0])
+    records = np.zeros(len(triangles), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    records["v"] = lps[triangles]
+    path.write_bytes(b"SPACE=LPS".ljust(80, b" ") + struct.pack("<I", len(triangles)) + records.tobytes())
+
+
+def test_navdemo_with_a_slicer_model_and_plan(venv_bin: Path, tmp_path: Path) -> None:
+    """--model (an LPS STL) and --landmarks (an LPS .mrk.json): the simulator's phantom and the service's
+    model are the same bone, and the plan is used as given."""
+    from navdemo import planning
+    from registration_service.io.mesh import load_mesh
+    from registration_service.io.points import write_markups_json
+
+    mesh = load_mesh(ROOT / "registration_service" / "data" / "ProximalFemur.ply")
+    model = tmp_path / "femur.stl"
+    _write_lps_stl(model, np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    surface = planning.prepare_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    plan = planning.choose_landmarks(surface, 5, np.random.default_rng(21))
+    plan_file = tmp_path / "plan.mrk.json"
+    write_markups_json(plan_file, [f"P{i}" for i in range(1, 6)], plan, coordinate_system="LPS")
+    out = tmp_path / "demo"
+    result = subprocess.run(
+        [str(venv_bin / "navdemo"), "--model", str(model), "--landmarks", str(plan_file),
+         "--surface-points", "4", "--seed", "4", "--out", str(out)],
+        capture_output=True, text=True, timeout=110, cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    assert "landmark 5/5 P5" in result.stdout
+    assert "CheckPlan" not in result.stdout  # a given plan is used as it is
+    summary = json.loads((out / "navdemo.json").read_text())
+    assert summary["true_tre_mm"]["rms"] < 1.0
+    sim = summary["commands"]["vicra-sim"]
+    assert sim[sim.index("--model") + 1] == str(out / "phantom.ply")
+    phantom = load_mesh(out / "phantom.ply")
+    # the same RAS surface (an STL round trip reorders the vertices)
+    assert len(phantom.triangles) == len(mesh.triangles)
+    gap = np.linalg.norm(np.asarray(phantom.vertices)[:, None] - np.asarray(mesh.vertices)[None], axis=2).min(
+        axis=1
+    )
+    assert gap.max() < 1e-4
+
+
+def test_navdemo_refuses_a_broken_model_before_starting_anything(venv_bin: Path, tmp_path: Path) -> None:
+    broken = tmp_path / "broken.stl"
+    broken.write_bytes(b"SPACE=LPS".ljust(80, b" ") + struct.pack("<I", 1000) + b"\0" * 50)
+    result = subprocess.run(
+        [str(venv_bin / "navdemo"), "--model", str(broken), "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, timeout=60, cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "broken.stl" in result.stderr
+    assert not (tmp_path / "o").exists()

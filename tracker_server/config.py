@@ -169,6 +169,17 @@ def _positive_float(value: Any, where: str) -> float:
     return float(value)
 
 
+def _number(value: Any, where: str, minimum: float = 0.0) -> float:
+    """A finite number >= ``minimum`` from YAML or XML text."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(number) or number < minimum:
+        raise ConfigError(f"{where}: expected a finite number >= {minimum:g}, got {value!r}")
+    return number
+
+
 def _bool(value: Any, where: str) -> bool:
     if isinstance(value, bool):
         return value
@@ -288,9 +299,11 @@ _SERVER_KEYS = {
 
 def load_yaml(path: Path) -> TrackerConfig:
     try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"--config: cannot read {path}: {exc}") from None
     return config_from_mapping(raw, base_dir=path.parent, source=path)
 
 
@@ -341,7 +354,7 @@ def config_from_mapping(raw: Any, base_dir: Path, source: Path | None = None) ->
                 _frame_name(_require(entry, "from", where), f"{where}.from"),
                 _frame_name(_require(entry, "to", where), f"{where}.to"),
                 parse_matrix(_require(entry, "matrix", where), f"{where}.matrix"),
-                float(entry.get("error", 0.0)),
+                _number(entry.get("error", 0.0), f"{where}.error"),
                 str(entry.get("date", "")),
             )
         )
@@ -412,7 +425,9 @@ def load_plus_xml(path: Path) -> TrackerConfig:
                 "number, or override it with --device"
             )
         url_text = f"serial://{path_text}?baud={baud}"
-    rate = _positive_float(float(device.get("AcquisitionRate", "20")), "Device@AcquisitionRate")
+    rate = _positive_float(
+        _number(device.get("AcquisitionRate", "20"), "Device@AcquisitionRate"), "Device@AcquisitionRate"
+    )
     reference = device.get("ToolReferenceFrame")
     if not reference:
         logger.warning("Device@ToolReferenceFrame missing; using the device id %r as PLUS does", device_id)
@@ -446,7 +461,7 @@ def load_plus_xml(path: Path) -> TrackerConfig:
                 _frame_name(item.get("From"), f"{where}@From"),
                 _frame_name(item.get("To"), f"{where}@To"),
                 parse_matrix(values, f"{where}@Matrix"),
-                float(item.get("Error", "0") or 0),
+                _number(item.get("Error", "0") or 0, f"{where}@Error"),
                 item.get("Date", ""),
             )
         )
@@ -458,7 +473,9 @@ def load_plus_xml(path: Path) -> TrackerConfig:
     if port_text is None:
         raise ConfigError("PlusOpenIGTLinkServer@ListeningPort: missing (required, usually 18944)")
     names = tuple(t.get("Name", "") for t in server_el.iter("Transform") if t.get("Name") is not None)
-    keep_alive = float(server_el.get("KeepAliveIntervalSec", "0.25"))
+    keep_alive = _number(
+        server_el.get("KeepAliveIntervalSec", "0.25"), "PlusOpenIGTLinkServer@KeepAliveIntervalSec"
+    )
     server = ServerConfig(
         host=DEFAULT_HOST,
         listening_port=_port(port_text, "PlusOpenIGTLinkServer@ListeningPort"),
@@ -486,7 +503,10 @@ def load_config(path: str | Path) -> TrackerConfig:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"--config: file {str(path)!r} not found")
-    head = path.read_bytes()[:200].lstrip()
+    try:
+        head = path.read_bytes()[:200].lstrip()
+    except OSError as exc:
+        raise ConfigError(f"--config: cannot read {path}: {exc}") from None
     if path.suffix.lower() == ".xml" or head.startswith(b"<"):
         return load_plus_xml(path)
     return load_yaml(path)

@@ -102,6 +102,7 @@ def test_good_yaml_loads_with_typed_values(rom_dir: Path) -> None:
         (["server", "transform_names"], ["StylusTipToReferenceFrame"], "longer than 20"),
         (["server", "send_valid_transforms_only"], "maybe", "server.send_valid_transforms_only"),
         (["device"], KeyError, "config.device: missing"),
+        (["coordinate_definitions", 0, "error"], "big", "coordinate_definitions[0].error"),
     ],
 )
 def test_bad_yaml_names_the_key(rom_dir: Path, path: list[object], value: object, fragment: str) -> None:
@@ -193,6 +194,9 @@ def test_plus_xml_numbered_port_and_vega(rom_dir: Path) -> None:
         (lambda s: s.replace("roms/stylus.rom", "roms/missing.rom"), "RomFile"),
         (lambda s: s.replace("0 0 1 -88.5  0 0 0 1", "0 0 1"), "Matrix"),
         (lambda s: s.replace("<PlusOpenIGTLinkServer", "<PlusOpenIGTLinkServer<"), "not well-formed"),
+        (lambda s: s.replace('AcquisitionRate="20"', 'AcquisitionRate="fast"'), "Device@AcquisitionRate"),
+        (lambda s: s.replace('Error="0.55"', 'Error="-1"'), "@Error"),
+        (lambda s: s.replace('SerialPort="/dev/ttyUSB0"', 'SerialPort="COM3"'), "SerialPort"),
     ],
 )
 def test_bad_plus_xml_names_the_element(rom_dir: Path, edit, fragment: str) -> None:
@@ -232,3 +236,14 @@ def test_cli_exits_2_on_bad_config(rom_dir: Path) -> None:
     )
     assert result.returncode == 2
     assert "device.rate_hz" in result.stderr
+
+
+def test_binary_or_list_yaml_is_refused(tmp_path: Path) -> None:
+    binary = tmp_path / "x.yaml"
+    binary.write_bytes(bytes(range(256)))
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(binary)
+    listed = tmp_path / "y.yaml"
+    listed.write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="expected a mapping"):
+        load_config(listed)

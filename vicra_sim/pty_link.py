@@ -35,6 +35,9 @@ class PtyLink:
         self.strict_baud = strict_baud
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
+        attrs = termios.tcgetattr(self.slave)
+        attrs[4] = attrs[5] = termios.B9600  # the line starts at the device's power-on speed
+        termios.tcsetattr(self.slave, termios.TCSANOW, attrs)
         fcntl.ioctl(self.master, termios.TIOCPKT, b"\x01\x00\x00\x00")
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self.slave)

@@ -46,12 +46,16 @@ def test_service_bad_config_key_exits_2(venv_bin: Path, tmp_path: Path) -> None:
 
 
 def test_service_port_in_use_exits_1(venv_bin: Path, tmp_path: Path) -> None:
+    config = tmp_path / "no-model.yaml"
+    config.write_text("model: null\n")
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
         done = run(
             venv_bin / "registration-service",
+            "--config",
+            str(config),
             "--port",
             str(port),
             "--tracker",
@@ -73,3 +77,13 @@ def test_service_port_in_use_exits_1(venv_bin: Path, tmp_path: Path) -> None:
 )
 def test_regctl_bad_usage_exits_2(venv_bin: Path, args: list[str]) -> None:
     assert run(venv_bin / "regctl", *args).returncode == 2
+
+
+def test_regctl_without_a_server_exits_3(venv_bin: Path) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    done = run(venv_bin / "regctl", "--port", str(port), "--timeout", "0.5", "--json", "GetStatus")
+    assert done.returncode == 3
+    assert "cannot connect" in done.stderr
+    assert '"NO_REPLY"' in done.stdout

@@ -271,7 +271,7 @@ def test_workflow_matches_ground_truth(stack: Stack, femur: tuple[np.ndarray, Pa
         assert reply["message"].startswith(f"landmark {i}")
     landmarks = stack.ok("RegisterLandmarks")
     assert float(landmarks["metadata"]["FRE"]) < 1.0
-    for point in spread_points(vertices, 22, first=9)[4:14]:
+    for point in spread_points(vertices, 22, first=9)[4:12]:
         stack.sim.place_tip(point)
         stack.ok("CollectSurfacePoint")
     surface = stack.ok("RegisterSurface", MaxIterations=60)
@@ -408,14 +408,3 @@ def test_regctl_watch_shows_tools_and_outputs(stack: Stack) -> None:
     assert done.returncode == 0, done.stderr
     last = done.stdout.decode().strip().splitlines()[-1]
     assert "StylusToReference=OK" in last and "landmarks" in last
-
-
-def test_regctl_no_server_exits_3(stack: Stack) -> None:
-    done = subprocess.run(
-        [str(stack.bin / "regctl"), "--port", str(free_port()), "--timeout", "1", "GetStatus"],
-        capture_output=True,
-        timeout=30,
-        check=False,
-    )
-    assert done.returncode == 3
-    assert b"cannot connect" in done.stderr

@@ -206,3 +206,23 @@ async def test_commands_both_forms_and_collection_over_the_wire(harness: Harness
     finally:
         await second.close()
     assert points is not None and TIP[2] == -160.0
+
+
+async def test_malformed_commands_fail_under_their_id(harness: Harness) -> None:
+    from protocols.igtl.codec import CommandBody, StringBody
+
+    broken = Message(
+        "COMMAND",
+        "command",
+        CommandBody(41, "CollectLandmark", '<Command Name="CollectLandmark" Index='),
+        header_version=2,
+    )
+    reply = await harness.client.request(broken, timeout=10)
+    command_id, result = parse_command_reply(reply)
+    assert command_id == 41 and not result.ok and "parse" in (result.error + result.message).lower()
+
+    legacy = Message("STRING", "CMD_42", StringBody("<NotACommand/>"))
+    reply = await harness.client.request(legacy, timeout=10)
+    command_id, result = parse_command_reply(reply)
+    assert command_id == 42 and reply.device_name == "ACK_42" and not result.ok
+    assert harness.service.workflow.state.landmarks == {}

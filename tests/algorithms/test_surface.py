@@ -231,3 +231,20 @@ def test_points_on_the_head_alone_do_not_fix_the_pose(femur: PreparedModel) -> N
         with_landmarks = _register(femur, case, initial=case.true)
         assert with_landmarks.status == "ok"
         assert target_error(femur, with_landmarks.matrix, case.true, femur.vertices).max() < 2.0
+
+
+def test_restarts_never_end_worse_than_the_single_start(femur: PreparedModel) -> None:
+    rng = np.random.default_rng(23)
+    for _ in range(5):
+        case = make_case(femur, rng, count=10, landmark_error_mm=3.0)
+        single = _register(femur, case, landmark_error_mm=3.0, restarts="never")
+        several = _register(femur, case, landmark_error_mm=3.0, restarts="always")
+        assert several.starts > single.starts == 1
+        assert several.objective <= single.objective + 1e-6
+
+
+def test_restarts_option_is_checked(femur: PreparedModel) -> None:
+    rng = np.random.default_rng(24)
+    case = make_case(femur, rng, count=10)
+    with pytest.raises(RegistrationInputError, match="restarts must be"):
+        _register(femur, case, restarts="sometimes")

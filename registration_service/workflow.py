@@ -227,6 +227,19 @@ class Workflow:
 
     def set_model(self, vertices: np.ndarray, triangles: np.ndarray, source: str, note: str = "") -> Outcome:
         v, t = validate_mesh(vertices, triangles, f"model from {source}")
+        current = self.state.model
+        if (
+            current is not None
+            and current.vertices.shape == v.shape
+            and current.triangles.shape == t.shape
+            and np.array_equal(current.vertices, v)
+            and np.array_equal(current.triangles, t)
+        ):
+            # Slicer re-pushes a node on every modification: the same model again changes nothing.
+            return Outcome(
+                f"model from {source} unchanged ({len(v)} vertices, {len(t)} triangles)",
+                {"ModelVertices": str(len(v)), "ModelTriangles": str(len(t)), "Unchanged": "1"},
+            )
         started = time.perf_counter()
         prepared = self._prepare(v, t, source)
         prepare_ms = (time.perf_counter() - started) * 1000.0
@@ -293,6 +306,17 @@ class Workflow:
 
     def set_planned(self, labels: list[str], positions: np.ndarray, source: str) -> Outcome:
         names, p = validate_planned(labels, positions, f"planned landmarks from {source}")
+        current = self.state.planned
+        if (
+            current is not None
+            and list(current.labels) == names
+            and current.positions.shape == p.shape
+            and np.array_equal(current.positions, p)
+        ):
+            return Outcome(
+                f"{len(p)} planned landmarks from {source} unchanged",
+                {"PlannedLandmarks": str(len(p)), "Unchanged": "1"},
+            )
         dropped = [i for i in self.state.landmarks if i > len(p)]
         self._commit({"type": "planned_set", "source": source, "labels": names, "positions": _matrix_list(p)})
         self._outputs_changed()

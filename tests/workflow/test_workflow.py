@@ -354,3 +354,18 @@ def test_report_text_leaves_out_bulk_to_fit() -> None:
     edge = {"status": "ok", "points": ['"'] * 700}  # 2.8 kB of JSON, 6 kB once the quotes are escaped
     assert "points" in json.loads(report_text(edge, 5000))
     assert "points" not in json.loads(report_text(edge, 5000, escaped=True))
+
+
+async def test_same_inputs_again_change_nothing(
+    workflow: Workflow, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    from registration_service.config import BUNDLED_FEMUR
+
+    plan_file = write_plan(tmp_path / "p.csv", spread_points(femur_vertices, 4))
+    assert (await run(workflow, "SetPlannedLandmarks", File=plan_file)).ok
+    before = snapshot(workflow)
+    again = await run(workflow, "SetPlannedLandmarks", File=plan_file)
+    assert again.ok and again.metadata.get("Unchanged") == "1"
+    model = await run(workflow, "SetModel", File=BUNDLED_FEMUR)  # the configured model is already loaded
+    assert model.ok and model.metadata.get("Unchanged") == "1"
+    assert snapshot(workflow) == before

@@ -63,6 +63,8 @@ class TriangleMesh:
 def load_mesh(path: str | Path, *, assume_space: Space = "RAS") -> TriangleMesh:
     """Read a model file into a RAS triangle mesh; raise MeshFormatError naming the file and the fault."""
     p = Path(path)
+    if assume_space not in ("RAS", "LPS"):
+        raise ValueError(f"assume_space must be 'RAS' or 'LPS', got {assume_space!r}")
     suffix = p.suffix.lower()
     if suffix not in SUPPORTED_SUFFIXES:
         raise MeshFormatError(
@@ -333,7 +335,9 @@ def _ply_ascii(body: bytes, elements: list[_PlyElement]) -> dict[str, dict[str, 
                 flat = np.zeros(1, dtype=np.int64)  # not plain integers: the row-by-row path below explains
             if el.count and flat.size % el.count == 0:
                 rows_table = flat.reshape(el.count, -1)
-                if rows_table.shape[1] == 4 and np.all(rows_table[:, 0] == 3):  # all triangles: the common case
+                if rows_table.shape[1] == 4 and np.all(
+                    rows_table[:, 0] == 3
+                ):  # all triangles: the common case
                     out[el.name] = {el.properties[0].name: rows_table[:, 1:]}
                     continue
         cols: dict[str, list[object]] = {p.name: [] for p in el.properties}

@@ -378,3 +378,8 @@ def test_binary_stl_with_nan(tmp_path: Path) -> None:
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(MeshFormatError, match="cannot read"):
         load_mesh(tmp_path / "absent.stl")
+
+
+def test_assume_space_must_be_ras_or_lps(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="assume_space"):
+        load_mesh(tmp_path / "x.stl", assume_space="lps")  # type: ignore[arg-type]

@@ -1,7 +1,8 @@
 """The tracker-server process core: NDI session thread -> asyncio publisher -> OpenIGTLink clients.
 
-The session thread hands each frame to the event loop with ``call_soon_threadsafe``; the loop turns it into
-TRANSFORM messages and broadcasts them (each client at its own header version, §1.5). Keep-alives,
+The NDI set-up runs on a worker thread; tracking polls run on the event loop itself, so a reply is turned
+into TRANSFORM messages and written to every client (each at its own header version, §1.5) without a thread
+hand-off. Keep-alives,
 GET_STATUS and slow or dead clients are handled by :class:`protocols.igtl.server.IgtlServer`.
 """
 
@@ -10,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import threading
 import time
 
 from protocols.igtl.commands import CommandRequest, CommandResult
@@ -37,8 +39,10 @@ class TrackerServer:
             keepalive_interval=config.server.keep_alive_interval_s,
         )
         self._transport = transport if transport is not None else open_transport(config.device.url)
-        self.session = NdiSession(config, self._transport, self._frame_from_thread, self._state_from_thread)
+        self.session = NdiSession(config, self._transport, self._on_frame, self._state_from_thread)
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread = 0
+        self._session_task: asyncio.Task[None] | None = None
         self.frames_received = 0
         self.messages_sent = 0
         self.started_at = time.time()
@@ -49,20 +53,34 @@ class TrackerServer:
         return self.igtl.port
 
     async def start(self) -> None:
+        """Listen, then run the NDI session: set-up on a worker thread, tracking on this event loop."""
         self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
         await self.igtl.start()
         for name in self.publisher.names:
             logger.info("publishing TRANSFORM %s", name)
-        self.session.start()
+        self._session_task = self._loop.create_task(self.session.run_async(), name="ndi-session")
 
     async def close(self) -> None:
-        loop = asyncio.get_running_loop()
-        await loop.run_in_executor(None, self.session.stop)
+        """Stop tracking (TSTOP, COMM:00000), then close every client connection."""
+        task, self._session_task = self._session_task, None
+        if task is not None:
+            self.session.request_stop()
+            try:
+                await asyncio.wait_for(asyncio.shield(task), 10.0)
+            except asyncio.TimeoutError:
+                logger.warning("tracker session did not stop within 10 s")
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
         await self.igtl.close()
 
     # --------------------------------------------------------------- session thread -> loop
 
-    def _frame_from_thread(self, frame: TrackerFrame) -> None:
+    def _on_frame(self, frame: TrackerFrame) -> None:
+        """Publish at once on the loop thread; from a session thread, hand the frame to the loop."""
+        if threading.get_ident() == self._loop_thread:
+            self.publish(frame)
+            return
         loop = self._loop
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):
@@ -71,6 +89,9 @@ class TrackerServer:
     def _state_from_thread(self, state: str, detail: str) -> None:
         loop = self._loop
         if loop is not None and not loop.is_closed() and state == "reconnecting":
+            if threading.get_ident() == self._loop_thread:
+                self._mark_lost()
+                return
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._mark_lost)
 

@@ -8,6 +8,7 @@ reconnecting with capped exponential back-off.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import math
@@ -150,6 +151,8 @@ class NdiSession:
         self._opened = False
         self._reply_end_utc = 0.0
         self._reply_end_perf = 0.0
+        self._last_frame: int | None = None
+        self._bad_replies = 0
         self.state = "idle"
         self.last_error = ""
         self.frames_published = 0
@@ -163,6 +166,10 @@ class NdiSession:
             raise RuntimeError("session already started")
         self._thread = threading.Thread(target=self.run, name="ndi-session", daemon=True)
         self._thread.start()
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` / :meth:`run_async` to finish after the current step."""
+        self._stop.set()
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
@@ -397,42 +404,155 @@ class NdiSession:
             frame, tuple(samples), reply.system_status, self._reply_end_utc, self._reply_end_perf
         )
 
-    def track(self) -> None:
-        """Poll in step with the device's frame clock and hand on each new frame number once.
+    def _handle_tracking(self, reply: TrackingReply, poll_started: float) -> float:
+        """Publish ``reply`` if it is a new frame; return the seconds to wait before the next poll.
 
         After a new frame the next poll starts 3/4 of a frame period after this one started; a poll that
         finds the same frame number retries 1/8 period later. So each frame is seen about 1/8 period after
         it exists, at roughly 1.5 polls per frame, without knowing the device's phase.
         """
         period = 1.0 / self._config.device.rate_hz
-        last_frame: int | None = None
-        bad_replies = 0
+        tracker_frame = self.frame_from_reply(reply)
+        if tracker_frame.frame != self._last_frame or not any(t.frame for t in tracker_frame.tools):
+            self._last_frame = tracker_frame.frame
+            self.frames_published += 1
+            logger.log(TRACE, "frame %d", tracker_frame.frame)
+            self._on_frame(tracker_frame)
+            delay = 0.75 * period
+        else:
+            delay = 0.125 * period
+        # The device samples the frame when the command arrives, so count from the poll's start.
+        return delay - (time.perf_counter() - poll_started)
+
+    def _bad_reply(self, exc: Exception) -> None:
+        """Garbage or a bad CRC: drop the input and retry, up to MAX_CONSECUTIVE_BAD_REPLIES in a row."""
+        self._bad_replies += 1
+        if self._bad_replies >= MAX_CONSECUTIVE_BAD_REPLIES:
+            raise SessionError(f"{self._bad_replies} bad tracking replies in a row, last: {exc}") from exc
+        logger.debug("bad tracking reply (%s); retrying", exc)
+        self._framer.clear()
+        self._transport.discard_input()
+
+    def track(self) -> None:
+        """Poll in step with the device's frame clock (blocking, on the session thread)."""
+        self._last_frame = None
+        self._bad_replies = 0
         while not self._stop.is_set():
             poll_started = time.perf_counter()
             try:
                 reply = self.poll()
-                bad_replies = 0
+                self._bad_replies = 0
             except (NdiDeviceError, DeviceResetError, TransportError, ReplyTimeout):
                 raise
             except (NdiProtocolError, SessionError) as exc:
-                bad_replies += 1
-                if bad_replies >= MAX_CONSECUTIVE_BAD_REPLIES:
-                    raise SessionError(f"{bad_replies} bad tracking replies in a row, last: {exc}") from exc
-                logger.debug("bad tracking reply (%s); retrying", exc)
-                self._framer.clear()
-                self._transport.discard_input()
+                self._bad_reply(exc)
                 continue
-            tracker_frame = self.frame_from_reply(reply)
-            if tracker_frame.frame != last_frame or not any(t.frame for t in tracker_frame.tools):
-                last_frame = tracker_frame.frame
-                self.frames_published += 1
-                logger.log(TRACE, "frame %d", tracker_frame.frame)
-                self._on_frame(tracker_frame)
-                delay = 0.75 * period
-            else:
-                delay = 0.125 * period
-            delay -= (
-                time.perf_counter() - poll_started
-            )  # the device samples the frame when the command arrives
+            delay = self._handle_tracking(reply, poll_started)
             if delay > 0:
                 self._stop.wait(delay)
+
+    # ------------------------------------------------------------------ asyncio variant
+
+    async def _command_async(self, name: str, params: str, fd: int) -> Reply:
+        """:meth:`command` on the event loop: the reply is read when the fd becomes readable."""
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[Reply] = loop.create_future()
+        framer = self._framer
+        framer.clear()
+
+        def readable() -> None:
+            if future.done():
+                return
+            try:
+                data = self._transport.read(4096, 0.0)
+                if not data:
+                    return
+                frames = framer.feed(data)
+                if frames:
+                    self._reply_end_utc = self._clock()
+                    self._reply_end_perf = time.perf_counter()
+                    framer.clear()
+                    future.set_result(parse_reply(frames[0]))
+            except Exception as exc:  # handed to the awaiting coroutine
+                future.set_exception(exc)
+
+        def timed_out() -> None:
+            if not future.done():
+                future.set_exception(ReplyTimeout(f"{name}: no reply within {self._timeout:.2f} s"))
+
+        loop.add_reader(fd, readable)
+        timer = loop.call_later(self._timeout, timed_out)
+        try:
+            self._transport.write(build_command(name, params))
+            reply = await future
+        finally:
+            timer.cancel()
+            loop.remove_reader(fd)
+        if isinstance(reply, ErrorReply):
+            raise NdiDeviceError(reply.code, f"{name}:{params} -> {reply.text}")
+        if isinstance(reply, ResetReply):
+            raise DeviceResetError(f"device reset itself (RESET in reply to {name})")
+        return reply
+
+    async def track_async(self) -> None:
+        """:meth:`track` as a coroutine: no thread hand-off between the reply and the publisher."""
+        fd = self._transport.fileno()
+        reply_kind = self._config.device.tracking_reply
+        self._last_frame = None
+        self._bad_replies = 0
+        while not self._stop.is_set():
+            poll_started = time.perf_counter()
+            try:
+                raw = await self._command_async(reply_kind, "0801", fd)
+                if reply_kind == "BX":
+                    if not isinstance(raw, BinaryReply):
+                        raise SessionError(f"BX: expected a binary reply, got {raw!r}")
+                    reply = parse_bx_body(raw.payload)
+                else:
+                    if not isinstance(raw, TextReply):
+                        raise SessionError(f"TX: expected a text reply, got {raw!r}")
+                    reply = parse_tx(raw.text)
+                self._bad_replies = 0
+            except (NdiDeviceError, DeviceResetError, TransportError, ReplyTimeout):
+                raise
+            except (NdiProtocolError, SessionError) as exc:
+                self._bad_reply(exc)
+                continue
+            delay = self._handle_tracking(reply, poll_started)
+            await asyncio.sleep(max(delay, 0.0))
+
+    async def run_async(self) -> None:
+        """:meth:`run` for an event loop: set-up and shutdown (blocking) on a worker thread, tracking on the
+        loop itself, the same recovery with capped back-off. Cancel the task (or :meth:`stop`) to end."""
+        loop = asyncio.get_running_loop()
+        backoff = BACKOFF_MIN_S
+        failing = False
+        try:
+            while not self._stop.is_set():
+                try:
+                    self._set_state("connecting")
+                    await loop.run_in_executor(None, self.connect)
+                    if failing:
+                        logger.info("tracker connection restored on %s", self._transport.url.text)
+                    failing = False
+                    backoff = BACKOFF_MIN_S
+                    self._set_state("tracking")
+                    await self.track_async()
+                    continue
+                except (TransportError, NdiProtocolError, SessionError, ValueError) as exc:
+                    self.last_error = str(exc)
+                    if failing:
+                        logger.debug("tracker reconnect failed: %s", exc)
+                    else:
+                        logger.warning("tracker: %s; reconnecting", exc)
+                except Exception as exc:  # a bug must not silently end tracking: log it and start over
+                    logger.exception("unexpected error in the tracker session")
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+                failing = True
+                self.reconnects += 1
+                self._set_state("reconnecting", self.last_error)
+                self._close_port()
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2, BACKOFF_MAX_S)
+        finally:
+            await asyncio.shield(loop.run_in_executor(None, self.shutdown))

@@ -56,6 +56,8 @@ class Transport(Protocol):
 
     def discard_input(self) -> None: ...
 
+    def fileno(self) -> int: ...
+
 
 class PySerialTransport:
     """A pyserial port (``serial``/``sim``) or TCP socket (``socket``) behind the :class:`Transport` API."""
@@ -161,6 +163,10 @@ class PySerialTransport:
             return bytes(port.read(min(max(port.in_waiting, 1), max_bytes)))
         except (serial.SerialException, OSError, ValueError) as exc:
             raise TransportError(f"read from {self.description} failed: {exc}") from exc
+
+    def fileno(self) -> int:
+        """The OS handle to wait on (event-loop readers)."""
+        return int(self._require().fileno())
 
     def discard_input(self) -> None:
         port = self._require()

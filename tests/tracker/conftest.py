@@ -62,7 +62,8 @@ class ScriptedNdiPeer:
         self.written: list[bytes] = []
         self.events: list[str] = []
         self._main_types = list(main_types)
-        self._pending = bytearray()
+        self._pipe_r, self._pipe_w = os.pipe()
+        os.set_blocking(self._pipe_r, False)
         self._after_break = False
         self._next_handle = 1
         self._tracking = False
@@ -87,27 +88,35 @@ class ScriptedNdiPeer:
     def send_break(self) -> None:
         self.events.append("break")
         self._after_break = True
-        self._pending += frame_reply("RESET")
+        self._push(frame_reply("RESET"))
 
     def set_baud(self, baud: int) -> None:
         self.events.append(f"baud {baud}")
 
+    def _push(self, data: bytes) -> None:
+        os.write(self._pipe_w, data)
+
+    def fileno(self) -> int:
+        return self._pipe_r
+
     def discard_input(self) -> None:
-        self._pending.clear()
+        while self.read(65536, 0.0):
+            pass
 
     def read(self, max_bytes: int, timeout_s: float) -> bytes:
-        if not self._pending:
-            time.sleep(min(timeout_s, 0.005))
-        out = bytes(self._pending[:max_bytes])
-        del self._pending[:max_bytes]
-        return out
+        import select
+
+        ready, _, _ = select.select([self._pipe_r], [], [], max(timeout_s, 0.0))
+        if not ready:
+            return b""
+        return os.read(self._pipe_r, max_bytes)
 
     def write(self, data: bytes) -> None:
         self.written.append(data)
         command = parse_command(data)
         reply = self._answer(command.name, command.params)
         if reply is not None:
-            self._pending += reply
+            self._push(reply)
 
     def _answer(self, name: str, params: str) -> bytes | None:
         handles = len(self._main_types)

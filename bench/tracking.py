@@ -399,6 +399,7 @@ def _pct(values: np.ndarray, q: float) -> float:
 def run() -> str:
     if not RECV.exists():
         raise RuntimeError(f"{RECV} missing: run `make peers` first")
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         latency = measure_latency(work)
@@ -408,6 +409,7 @@ def run() -> str:
             ours, cpu = asyncio.run(_fanout_ours(clients))
             fanout.append((clients, ours, cpu, _fanout_baseline(clients)))
         idle = measure_idle_cpu(work)
+    load_after = os.getloadavg()[0]
 
     ours_us, base_us = latency["ours"], latency["baseline"]
     assert isinstance(ours_us, np.ndarray) and isinstance(base_us, np.ndarray)
@@ -454,6 +456,10 @@ def run() -> str:
     lines += [
         "",
         f"Idle CPU of tracker-server (no clients, tracker not answering, 5 s): {idle:.2f} % (target < 1 %).",
+        "",
+        f"Machine: {os.cpu_count()} cores shared with other work; 1-minute load average {load_before:.1f} at the "
+        f"start and {load_after:.1f} at the end of this suite, so the tails (p99) mostly measure scheduling "
+        "delays, for the baseline as much as for tracker-server.",
     ]
     return "\n".join(lines)
 

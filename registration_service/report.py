@@ -210,8 +210,9 @@ def build_report(
 ) -> dict[str, Any]:
     """The report dict (JSON-ready). ``status`` defaults to "ok" when every step that ran is ok, else "failed".
 
-    ``expected_tre_mm`` defaults to the surface result's, then the landmark result's. ``timing_ms`` is merged
-    over the surface result's own timings; the contract's three keys are always present (0.0 when not run).
+    ``expected_tre_mm`` defaults to the surface result's, then the landmark result's. ``timing_ms`` (caller's
+    measurements) wins over the surface result's own phases (added as ``surface_<phase>``); the contract's three
+    keys are always present (0.0 when the step did not run).
     ``ground_truth`` is ``{"matrix": true ReferenceToRas, "tre_mm": {...}}`` or ``{"matrix", "targets"}``
     (targets in model RAS; the TRE is then computed for the final matrix).
     """
@@ -236,7 +237,10 @@ def build_report(
         "surface_registration": 0.0,
     }
     if surface is not None:
-        timing.update({f"surface_{k}" if k in timing else k: float(v) for k, v in surface.timing_ms.items()})
+        # the surface step's own phases, e.g. surface_iterations; its total stands in for the step's time
+        timing.update({f"surface_{k}": float(v) for k, v in surface.timing_ms.items()})
+        if "total" in surface.timing_ms:
+            timing["surface_registration"] = float(surface.timing_ms["total"])
     timing.update({k: float(v) for k, v in (timing_ms or {}).items()})
     all_warnings = list(warnings)
     for result, prefix in ((landmark, "landmarks"), (surface, "surface")):

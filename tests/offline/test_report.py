@@ -174,3 +174,14 @@ def test_residual_png(tmp_path: Path, results) -> None:  # type: ignore[no-untyp
     assert red.sum() > 20
     write_residual_png(tmp_path / "empty.png", build_report())
     assert (tmp_path / "empty.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_timing_keys(results) -> None:  # type: ignore[no-untyped-def]
+    landmark, surface = results
+    report = build_report(landmark=landmark, surface=surface)
+    timing = report["timing_ms"]
+    assert timing["surface_registration"] == pytest.approx(surface.timing_ms["total"])
+    assert all(f"surface_{k}" in timing for k in surface.timing_ms)
+    assert timing["model_preparation"] == 0.0
+    measured = build_report(landmark=landmark, surface=surface, timing_ms={"surface_registration": 99.0})
+    assert measured["timing_ms"]["surface_registration"] == 99.0

@@ -211,6 +211,11 @@ class CommandHandler:
         persistent = request.attributes.get("TransformPersistent", "TRUE").upper() in ("TRUE", "1")
         date = request.attributes.get("TransformDate", time.strftime("%m%d%y_%H%M%S"))
         repository = self._publisher.repository
+        if not repository.defines(name) and repository.connects(name):
+            raise ValueError(
+                f"{name} is already computed from other transforms; setting it would add a second route "
+                f"between {parts[0]} and {parts[1]}"
+            )
         inverse = f"{parts[1]}To{parts[0]}"
         if inverse in repository.names():
             repository.set_transform(inverse, Pose(np.linalg.inv(matrix)), persistent=persistent)

@@ -141,6 +141,15 @@ class TransformRepository:
         parts = split_transform_name(name)
         return parts is not None and (parts in self._persistent or parts[::-1] in self._persistent)
 
+    def defines(self, name: str) -> bool:
+        """True if ``name`` or its inverse is stored directly (not only reachable by a chain)."""
+        parts = split_transform_name(name)
+        return parts is not None and (parts in self._edges or parts[::-1] in self._edges)
+
+    def connects(self, name: str) -> bool:
+        """True if some chain of stored transforms links the two frames of ``name``."""
+        return self._plan(name) is not None
+
     def names(self) -> list[str]:
         return [f"{a}To{b}" for a, b in self._edges]
 

@@ -189,6 +189,17 @@ async def test_commands(rom_dir: Path) -> None:
             "StylusTipToStylus"
         ].split()[11] == "-88.5"
 
+        loop_maker = await ask(
+            "UpdateTransform", {"TransformName": "StylusToReference", "TransformValue": value}
+        )
+        assert not loop_maker.ok and "second route" in loop_maker.error
+        new_frame = await ask(
+            "UpdateTransform", {"TransformName": "NeedleTipToStylus", "TransformValue": value}
+        )
+        assert new_frame.ok
+        assert (await ask("GetTransform", {"TransformName": "NeedleTipToStylus"})).metadata[
+            "persistent"
+        ] == "TRUE"
         assert not (await ask("SaveConfig")).ok
         await _wait_for(lambda: server.frames_received > 0)
         status = await ask("GetStatus")

@@ -232,13 +232,16 @@ def test_hidden_tool_is_never_sent_as_valid_and_returns(stack) -> None:
     watcher = StreamWatcher(server.port)
     try:
         watcher.wait_valid(time.monotonic(), 5)
+        asked_at = time.monotonic()
         sim.control(cmd="hide", tool="Stylus")
-        hidden_at = time.monotonic()
+        hidden_wall = time.time()
         time.sleep(0.6)
-        settled = hidden_at + 0.2  # frames already in flight when the tool was hidden
+        # Judge by acquisition time (the TRANSFORM timestamp), with 0.1 s for a reply already in flight:
+        # nothing measured after the hide may carry the stylus, however late it was delivered.
         for name in ("StylusToTracker", "StylusToReference", "StylusTipToReference"):
-            assert watcher.any_since(settled, name) == [], name
-        assert watcher.valid_since(settled, "ReferenceToTracker"), "the other tool keeps streaming"
+            late = [m for m in watcher.any_since(asked_at, name) if m.timestamp > hidden_wall + 0.1]
+            assert late == [], name
+        assert watcher.valid_since(asked_at + 0.3, "ReferenceToTracker"), "the other tool keeps streaming"
         sim.control(cmd="show", tool="Stylus")
         assert watcher.wait_valid(time.monotonic(), 3, "StylusTipToReference") < 3
         assert watcher.connections == 1

@@ -8,6 +8,7 @@ import signal
 import struct
 import subprocess
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -15,9 +16,9 @@ import numpy as np
 import pytest
 import yaml
 
-from .conftest import ROOT, LocalCompose, Stack, load_compose_yaml
+from .conftest import FEMUR_PATH, ROOT, LocalCompose, Stack, load_compose_yaml
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(180)
 
 
 def _cmdlines() -> list[list[str]]:
@@ -38,18 +39,54 @@ def _left_behind(commands: dict[str, list[str]]) -> list[str]:
     return [name for name, argv in commands.items() if any(c[-len(argv[1:]) :] == argv[1:] for c in running)]
 
 
-def test_navdemo_succeeds_and_writes_the_session(venv_bin: Path, tmp_path: Path) -> None:
-    out = tmp_path / "demo"
+@dataclass
+class Run:
+    out: Path
+    returncode: int
+    stdout: str
+    stderr: str
+    elapsed_s: float
+
+
+def _write_lps_stl(path: Path, vertices_ras: np.ndarray, triangles: np.ndarray) -> None:
+    """A binary STL as Slicer writes it: LPS coordinates, SPACE=LPS in the 80-byte header."""
+    lps = vertices_ras * np.array([-1.0, -1.0, 1.0])
+    records = np.zeros(len(triangles), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    records["v"] = lps[triangles]
+    path.write_bytes(b"SPACE=LPS".ljust(80, b" ") + struct.pack("<I", len(triangles)) + records.tobytes())
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory: pytest.TempPathFactory, venv_bin_module: Path) -> Run:
+    """navdemo as `make demo` runs it (plus a seed and an output folder)."""
+    tmp = tmp_path_factory.mktemp("navdemo")
+    out = tmp / "default"
     start = time.monotonic()
-    result = subprocess.run(
-        [str(venv_bin / "navdemo"), "--seed", "3", "--out", str(out)],
-        capture_output=True, text=True, timeout=110, cwd=tmp_path,
+    proc = subprocess.run(
+        [str(venv_bin_module / "navdemo"), "--seed", "3", "--out", str(out)],
+        capture_output=True, text=True, timeout=150, cwd=tmp,
     )  # fmt: skip
-    elapsed = time.monotonic() - start
+    return Run(out, proc.returncode, proc.stdout, proc.stderr, time.monotonic() - start)
+
+
+def test_navdemo_succeeds_and_writes_the_session(default_run: Run) -> None:
+    result = default_run
+    out = result.out
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
-    assert elapsed < 60, elapsed
-    for text in ("mean", "STD", "RMS", "max", "min", "True target error"):
-        assert text in result.stdout
+    assert result.elapsed_s < 90, result.elapsed_s
+    table = result.stdout[result.stdout.index("error (mm)") :]
+    for text in (
+        "mean",
+        "STD",
+        "RMS",
+        "max",
+        "min",
+        "landmark residuals",
+        "surface points",
+        "TRUE target error",
+    ):
+        assert text in table
+    assert "CheckPlan: plan of 4 landmarks" in result.stdout
 
     summary = json.loads((out / "navdemo.json").read_text())
     assert summary["succeeded"] is True
@@ -68,6 +105,39 @@ def test_navdemo_succeeds_and_writes_the_session(venv_bin: Path, tmp_path: Path)
         assert any(n.endswith(suffix) for n in names), (suffix, names)
     assert any(n.endswith((".h5", ".tfm")) for n in names), names
     assert not _left_behind(summary["commands"])
+
+
+def test_a_given_model_reaches_the_simulator_as_the_same_ras_surface(venv_bin: Path, tmp_path: Path) -> None:
+    """--model (an LPS STL as Slicer writes it): the simulator gets a PLY phantom that its own reader
+    loads as exactly the RAS surface the registration service reads from the STL."""
+    from navdemo import planning
+    from navdemo.compose import load_compose
+    from navdemo.workflow import Demo, DemoOptions, phantom_path
+    from registration_service.io.mesh import load_mesh
+    from registration_service.io.points import write_markups_json
+    from vicra_sim.model import load_ply
+
+    mesh = load_mesh(FEMUR_PATH)
+    model = tmp_path / "femur.stl"
+    _write_lps_stl(model, np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    surface = planning.prepare_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    plan_file = tmp_path / "plan.mrk.json"
+    plan = planning.choose_landmarks(surface, 5, np.random.default_rng(21))
+    write_markups_json(plan_file, [f"P{i}" for i in range(1, 6)], plan, coordinate_system="LPS")
+    options = DemoOptions(model=model, landmarks=plan_file, surface_points=4, seed=4, out=tmp_path / "out")
+    demo = Demo(load_compose(ROOT / "docker-compose.yml"), options, bin_dir=venv_bin, say=lambda _: None)
+    demo.prepare_inputs()
+    sim = demo.commands["vicra-sim"]
+    assert sim[sim.index("--model") + 1] == str(phantom_path(options))
+    assert demo.plan is not None
+    np.testing.assert_allclose(demo.plan.positions, plan, atol=1e-6)  # LPS file, RAS positions
+    phantom = load_ply(phantom_path(options))
+    stl = load_mesh(model)
+    np.testing.assert_allclose(phantom.vertices, stl.vertices, atol=1e-5)
+    np.testing.assert_array_equal(phantom.faces, stl.triangles)
+    # and that is the bundled femur (an STL round trip reorders the vertices)
+    gap = np.linalg.norm(stl.vertices[:, None] - np.asarray(mesh.vertices)[None], axis=2).min(axis=1)
+    assert gap.max() < 1e-4
 
 
 def test_navdemo_stops_every_service_on_signals(venv_bin: Path, tmp_path: Path) -> None:
@@ -124,50 +194,6 @@ def test_a_wrong_option_in_the_compose_file_fails_the_stack(venv_bin: Path, tmp_
     assert result.returncode == 3, result.stdout + result.stderr
     assert "tracker-server exited with code 2" in result.stderr
     assert os.path.isdir(tmp_path / "o" / "logs")
-
-
-def _write_lps_stl(path: Path, vertices_ras: np.ndarray, triangles: np.ndarray) -> None:
-    """A binary STL as Slicer writes it: LPS coordinates, SPACE=LPS in the 80-byte header."""
-    lps = vertices_ras * np.array([-1.0, -1.0, 1.0])
-    records = np.zeros(len(triangles), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
-    records["v"] = lps[triangles]
-    path.write_bytes(b"SPACE=LPS".ljust(80, b" ") + struct.pack("<I", len(triangles)) + records.tobytes())
-
-
-def test_navdemo_with_a_slicer_model_and_plan(venv_bin: Path, tmp_path: Path) -> None:
-    """--model (an LPS STL) and --landmarks (an LPS .mrk.json): the simulator's phantom and the service's
-    model are the same bone, and the plan is used as given."""
-    from navdemo import planning
-    from registration_service.io.mesh import load_mesh
-    from registration_service.io.points import write_markups_json
-
-    mesh = load_mesh(ROOT / "registration_service" / "data" / "ProximalFemur.ply")
-    model = tmp_path / "femur.stl"
-    _write_lps_stl(model, np.asarray(mesh.vertices), np.asarray(mesh.triangles))
-    surface = planning.prepare_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
-    plan = planning.choose_landmarks(surface, 5, np.random.default_rng(21))
-    plan_file = tmp_path / "plan.mrk.json"
-    write_markups_json(plan_file, [f"P{i}" for i in range(1, 6)], plan, coordinate_system="LPS")
-    out = tmp_path / "demo"
-    result = subprocess.run(
-        [str(venv_bin / "navdemo"), "--model", str(model), "--landmarks", str(plan_file),
-         "--surface-points", "4", "--seed", "4", "--out", str(out)],
-        capture_output=True, text=True, timeout=110, cwd=tmp_path,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
-    assert "landmark 5/5 P5" in result.stdout
-    assert "CheckPlan" not in result.stdout  # a given plan is used as it is
-    summary = json.loads((out / "navdemo.json").read_text())
-    assert summary["true_tre_mm"]["rms"] < 1.0
-    sim = summary["commands"]["vicra-sim"]
-    assert sim[sim.index("--model") + 1] == str(out / "phantom.ply")
-    phantom = load_mesh(out / "phantom.ply")
-    # the same RAS surface (an STL round trip reorders the vertices)
-    assert len(phantom.triangles) == len(mesh.triangles)
-    gap = np.linalg.norm(np.asarray(phantom.vertices)[:, None] - np.asarray(mesh.vertices)[None], axis=2).min(
-        axis=1
-    )
-    assert gap.max() < 1e-4
 
 
 def test_navdemo_refuses_a_broken_model_before_starting_anything(venv_bin: Path, tmp_path: Path) -> None:

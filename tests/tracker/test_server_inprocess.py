@@ -97,6 +97,7 @@ async def test_v1_v2_metadata_hidden_tool_and_return(rom_dir: Path) -> None:
         assert any(abs(m.timestamp - stamp) < 1e-6 for m in v2.transforms("StylusToTracker"))
 
         peer.hidden.add(1)
+        await asyncio.sleep(0.1)  # a reply already in flight may still carry the stylus
         count = len(v2.transforms("StylusToTracker"))
         await asyncio.sleep(0.3)
         assert len(v2.transforms("StylusToTracker")) == count

@@ -153,7 +153,9 @@ class Workflow:
                 logger.error("configured planned landmarks not loaded: %s", exc)
 
     def close(self) -> None:
+        """Stop without finishing the session (it resumes on the next start); outputs are brought up to date."""
         if self.session is not None:
+            self._write_outputs()
             self.session.close(finished=False)
             self.session = None
 
@@ -549,6 +551,7 @@ class Workflow:
             metadata["ExpectedTRE"] = _fmt(result.expected_tre_mm)
         if result.status != "ok":
             self._commit({"type": "registration_failed", "step": "landmarks", "result": section})
+            self._write_outputs()
             self._outputs_changed()
             raise CommandFailed(
                 f"landmark registration failed: FRE {fre:.2f} mm; {'; '.join(result.warnings)}", metadata
@@ -637,6 +640,7 @@ class Workflow:
             headline += f"; outliers {metadata['Outliers']}"
         if result.status != "ok":
             self._commit({"type": "registration_failed", "step": "surface", "result": section})
+            self._write_outputs()
             self._outputs_changed()
             raise CommandFailed(
                 f"surface registration failed: {headline}; {'; '.join(result.warnings)}\n{table}", metadata
@@ -791,6 +795,7 @@ class Workflow:
             raise CommandFailed(f"could not create a new session: {exc}") from exc
         # Keep the inputs and a pivot calibration across sessions: same patient model, plan and stylus.
         model, planned = old.state.model, old.state.planned
+        self._write_outputs()  # the closing session's files show its final state
         pivot = (
             (old.state.tip_calibration, old.state.pivot_result)
             if old.state.tip_calibration_source == "pivot"
@@ -825,9 +830,6 @@ class Workflow:
             f"new session {new.session_id} (previous {old.session_id} kept in {old.folder})",
             {"Session": new.session_id, "PreviousSession": old.session_id, "SessionDir": str(new.folder)},
         )
-
-    def write_outputs(self) -> None:
-        self._write_outputs()
 
     def _write_outputs(self) -> None:
         """Report JSON, error table CSV, transform (.h5), markups and residual plot in the session folder."""

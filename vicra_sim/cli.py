@@ -10,18 +10,19 @@ import sys
 import time
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from .control import Controller, ControlServer
-from .engine import DEFAULT_FREEZE_TAG, EngineConfig, VicraEngine
-from .model import ModelError, load_ply
-from .pty_link import PtyLink
-from .scene import Scene
-from .tcp_link import TcpLink
+if TYPE_CHECKING:
+    from .scene import Scene
+
+# numpy and the simulator modules are imported only once the arguments are valid, so that --help and
+# usage errors answer at once.
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "registration_service" / "data" / "ProximalFemur.ply"
 DEFAULT_TCP_PORT = 8765
+DEFAULT_FREEZE_TAG = "Polaris Vicra Rev 007.000"  # equal to engine.DEFAULT_FREEZE_TAG (tested)
 
 
 def _version() -> str:
@@ -113,6 +114,11 @@ def _check(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
 
 
 async def _run(args: argparse.Namespace, scene: Scene) -> int:
+    from .control import Controller, ControlServer
+    from .engine import EngineConfig, VicraEngine
+    from .pty_link import PtyLink
+    from .tcp_link import TcpLink
+
     loop = asyncio.get_running_loop()
     config = EngineConfig(
         rate_hz=args.rate_hz,
@@ -172,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr
     )
+    from .model import ModelError, load_ply
+    from .scene import Scene
+
     try:
         scene = Scene(load_ply(args.model))
     except (ModelError, OSError) as exc:

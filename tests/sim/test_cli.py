@@ -43,3 +43,9 @@ def test_bad_model_file_exits_2(venv_bin: Path, tmp_path: Path) -> None:
     bad.write_text("solid nothing\n")
     out = run(venv_bin, "--pty", "--model", str(bad))
     assert out.returncode == 2 and "bad.ply" in out.stderr
+
+
+def test_cli_default_freeze_tag_matches_the_engine() -> None:
+    from vicra_sim import cli, engine
+
+    assert cli.DEFAULT_FREEZE_TAG == engine.DEFAULT_FREEZE_TAG

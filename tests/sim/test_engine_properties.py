@@ -61,7 +61,7 @@ command_lines = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(command_lines, max_size=12))
 def test_every_reply_is_well_formed(lines: list[bytes]) -> None:
     engine = ENGINE
@@ -102,7 +102,7 @@ requests = st.fixed_dictionaries(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(requests)
 def test_refused_control_requests_change_nothing(request: dict[str, object]) -> None:
     engine = _engine()

@@ -245,20 +245,27 @@ COMMANDS: dict[str, Handler] = {
 }
 
 
+# Commands that only read the state answer at once, even while a collection waits for its window.
+READ_ONLY = frozenset({"GetStatus", "GetReport"})
+
+
 async def execute(workflow: Workflow, name: str, attributes: Mapping[str, str]) -> Reply:
-    """Run one command to completion, serialised with every other command."""
+    """Run one command to completion; commands that change the session run one at a time."""
     handler = COMMANDS.get(name)
     if handler is None:
         known = ", ".join(COMMANDS)
         return Reply(False, f"Unknown command '{name}'. Known commands: {known}", {})
-    async with workflow.lock:
-        try:
+    try:
+        if name in READ_ONLY:
             outcome = await handler(workflow, Attributes(name, attributes))
-        except CommandFailed as exc:
-            logger.info("%s FAIL: %s", name, exc)
-            return Reply(False, str(exc), dict(exc.metadata))
-        except Exception as exc:
-            logger.exception("%s raised", name)
-            return Reply(False, f"{name}: internal error, nothing changed: {type(exc).__name__}: {exc}", {})
+        else:
+            async with workflow.lock:
+                outcome = await handler(workflow, Attributes(name, attributes))
+    except CommandFailed as exc:
+        logger.info("%s FAIL: %s", name, exc)
+        return Reply(False, str(exc), dict(exc.metadata))
+    except Exception as exc:
+        logger.exception("%s raised", name)
+        return Reply(False, f"{name}: internal error, nothing changed: {type(exc).__name__}: {exc}", {})
     logger.info("%s SUCCESS: %.200s", name, outcome.message.splitlines()[0] if outcome.message else "")
     return Reply(True, outcome.message, dict(outcome.metadata))

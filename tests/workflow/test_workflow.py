@@ -369,3 +369,21 @@ async def test_same_inputs_again_change_nothing(
     model = await run(workflow, "SetModel", File=BUNDLED_FEMUR)  # the configured model is already loaded
     assert model.ok and model.metadata.get("Unchanged") == "1"
     assert snapshot(workflow) == before
+
+
+async def test_status_answers_while_a_collection_waits(
+    workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    assert (
+        await run(
+            workflow,
+            "SetPlannedLandmarks",
+            File=write_plan(tmp_path / "p.csv", spread_points(femur_vertices, 4)),
+        )
+    ).ok
+    stylus.velocity = np.array([50.0, 0.0, 0.0])  # keeps the collection waiting until its timeout
+    collecting = asyncio.ensure_future(run(workflow, "CollectLandmark", Index=1))
+    await asyncio.sleep(0.05)
+    status = await asyncio.wait_for(run(workflow, "GetStatus"), 0.2)
+    assert status.ok and not collecting.done()
+    assert not (await collecting).ok

@@ -56,3 +56,30 @@ def test_sksurgery_spectra_freeze_tag_tx_three_roms(sim_factory: Any) -> None:
     out = run_client(client_sks, sim.endpoint, [STYLUS_ROM, REFERENCE_ROM, TOOL_ROM], 3)
     assert out["capture"] == "TX:0801"
     _check_poses(out, truth, ["Stylus", "Reference", "Tool"])
+
+
+def client_sks_vega(host: str, port: int, roms: list[str], stub_dir: str) -> dict[str, Any]:
+    import os
+
+    # scikit-surgery runs `ping -c 1 HOST` before connecting; this machine has no ping binary, so a stub
+    # that reports the host reachable stands in for it (the connection itself is real TCP).
+    os.environ["PATH"] = stub_dir + os.pathsep + os.environ.get("PATH", "")
+    from sksurgerynditracker.nditracker import NDITracker
+
+    tracker = NDITracker({"tracker type": "vega", "ip address": host, "port": port, "romfiles": roms})
+    tracker.start_tracking()
+    port_handles, _, _, tracking, quality = tracker.get_frame()
+    tracker.stop_tracking()
+    tracker.close()
+    return {"tracking": [np.asarray(t).tolist() for t in tracking], "quality": list(quality)}
+
+
+def test_sksurgery_vega_over_tcp(sim_factory: Any, tmp_path: Any) -> None:
+    sim = sim_factory("--tcp", "127.0.0.1:0")
+    host, port = sim.endpoint.rsplit(":", 1)
+    stub = tmp_path / "ping"
+    stub.write_text("#!/bin/sh\nexit 0\n")
+    stub.chmod(0o755)
+    truth = sim.ok({"cmd": "ground_truth"})
+    out = run_client(client_sks_vega, host, int(port), [STYLUS_ROM, REFERENCE_ROM], str(tmp_path))
+    _check_poses(out, truth, ["Stylus", "Reference"])

@@ -1,8 +1,8 @@
 """From tracker frames to OpenIGTLink messages, and the PLUS-style commands (openigtlink-plus.md §2, §3).
 
 Pure logic, no sockets: :class:`TransformPublisher` keeps the transform repository up to date and turns each
-:class:`~tracker_server.session.TrackerFrame` into one TRANSFORM per configured name (header v2 with
-``TransformStatus``/``TransformValid``; the server sends v1 to clients that have not spoken v2).
+:class:`~tracker_server.session.TrackerFrame` into one TRANSFORM per configured name, encoded at header v1
+(clients that have not spoken v2) and v2 (with ``TransformStatus``/``TransformValid``).
 :class:`CommandHandler` answers RequestChannelIds, RequestDeviceIds, GetTransform, UpdateTransform,
 SaveConfig, Version and GetStatus.
 """
@@ -17,7 +17,6 @@ from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 
-from protocols.igtl.codec import Message, TransformBody
 from protocols.igtl.commands import CommandRequest, CommandResult
 from tracker_server.config import ConfigError, TrackerConfig, parse_matrix, split_transform_name
 from tracker_server.repository import Pose, ToolStatus, TransformRepository
@@ -102,20 +101,6 @@ class TransformPublisher:
                 )
             )
         return out
-
-    def messages(self, frame: TrackerFrame) -> list[Message]:
-        """The same frame as codec :class:`Message` values (header v2), for callers that want values."""
-        return [
-            Message(
-                "TRANSFORM",
-                name,
-                TransformBody(pose.matrix),
-                frame.acquired_utc,
-                {"TransformStatus": pose.status.name, "TransformValid": "1" if pose.valid else "0"},
-                header_version=2,
-            )
-            for name, pose in self.update(frame)
-        ]
 
 
 class CommandHandler:

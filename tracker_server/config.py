@@ -137,7 +137,7 @@ class TrackerConfig:
         return f"{tool_id}To{self.tool_reference_frame}"
 
 
-# ---------------------------------------------------------------- helpers
+# ---------------------------------------------------------------- value checks
 
 
 def _require(mapping: dict[str, Any], key: str, where: str) -> Any:

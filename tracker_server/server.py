@@ -42,7 +42,7 @@ class TrackerServer:
         self.session = NdiSession(config, self._transport, self._on_frame, self._state_from_thread)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread = 0
-        self._session_task: asyncio.Task[None] | None = None
+        self._session_run: asyncio.Task[None] | None = None
         self.frames_received = 0
         self.messages_sent = 0
         self.started_at = time.time()
@@ -59,19 +59,19 @@ class TrackerServer:
         await self.igtl.start()
         for name in self.publisher.names:
             logger.info("publishing TRANSFORM %s", name)
-        self._session_task = self._loop.create_task(self.session.run_async(), name="ndi-session")
+        self._session_run = self._loop.create_task(self.session.run_async(), name="ndi-session")
 
     async def close(self) -> None:
         """Stop tracking (TSTOP, COMM:00000), then close every client connection."""
-        task, self._session_task = self._session_task, None
-        if task is not None:
+        running, self._session_run = self._session_run, None
+        if running is not None:
             self.session.request_stop()
             try:
-                await asyncio.wait_for(asyncio.shield(task), 10.0)
+                await asyncio.wait_for(asyncio.shield(running), 10.0)
             except asyncio.TimeoutError:
                 logger.warning("tracker session did not stop within 10 s")
-                task.cancel()
-                await asyncio.gather(task, return_exceptions=True)
+                running.cancel()
+                await asyncio.gather(running, return_exceptions=True)
         await self.igtl.close()
 
     # --------------------------------------------------------------- session thread -> loop

@@ -523,7 +523,7 @@ class NdiSession:
 
     async def run_async(self) -> None:
         """:meth:`run` for an event loop: set-up and shutdown (blocking) on a worker thread, tracking on the
-        loop itself, the same recovery with capped back-off. Cancel the task (or :meth:`stop`) to end."""
+        loop itself, the same recovery with capped back-off. Call :meth:`request_stop` to end it."""
         loop = asyncio.get_running_loop()
         backoff = BACKOFF_MIN_S
         failing = False

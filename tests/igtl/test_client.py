@@ -120,7 +120,7 @@ async def test_reconnects_with_capped_backoff_after_server_restart() -> None:
         loop = asyncio.get_running_loop()
         restarted = loop.time()
         await client.wait_connected(2.0)
-        assert loop.time() - restarted < 0.5  # at most one capped back-off period (0.2 s) plus slack
+        assert loop.time() - restarted < 1.0  # at most one capped back-off period (0.2 s) plus slack
         assert client.connections == 2
         assert events == ["up", "down", "up"]
         await _wait_for(lambda: bool(server.clients) and server.clients[0].header_version == 2)

@@ -346,8 +346,8 @@ def test_large_polydata_round_trip_is_fast() -> None:
 
     rng = np.random.default_rng(1)
     points = rng.normal(size=(250_000, 3)).astype(np.float32).astype(np.float64)
-    faces = tuple(map(tuple, rng.integers(0, 250_000, size=(500_000, 3)).tolist()))
-    body = PolyDataBody(points, polygons=faces)
+    faces = rng.integers(0, 250_000, size=(500_000, 3))
+    body = PolyDataBody(points, polygons=faces)  # type: ignore[arg-type]  # an (n, 3) int array is accepted
     start = time.perf_counter()
     wire = encode_message(Message("POLYDATA", "Model", body))
     decoder = MessageDecoder()
@@ -356,6 +356,8 @@ def test_large_polydata_round_trip_is_fast() -> None:
     assert decoded.body == body
     assert len(wire) < decoder.max_body_size
     assert elapsed < 20.0
+    assert isinstance(decoded.body, PolyDataBody)
+    assert decoded.body.polygons[-1] == tuple(faces[-1].tolist())
 
 
 @settings(max_examples=300, deadline=None)

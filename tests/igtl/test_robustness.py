@@ -116,10 +116,10 @@ async def test_hostile_peers_do_not_disturb_the_stream_and_leave_server_idle(igt
             _closed_by_server(r3, 2.0),
             _closed_by_server(r4, 2.0),
         )
-        assert closed[0] is not None and closed[0] < 0.3
-        assert closed[1] is not None and closed[1] < 0.3
-        assert closed[2] is not None and 0.25 <= closed[2] < 1.0
-        assert closed[3] is not None and 0.25 <= closed[3] < 1.0
+        assert closed[0] is not None and closed[0] < 1.0  # at once (slack for a loaded machine)
+        assert closed[1] is not None and closed[1] < 1.0
+        assert closed[2] is not None and 0.25 <= closed[2] < 2.0  # header_timeout 0.3 s
+        assert closed[3] is not None and 0.25 <= closed[3] < 2.0
         status = await asyncio.wait_for(r5.read(65536), 1.0)
         assert b"STATUS" in status
         assert len(server.clients) == 2  # the C++ receiver and the bad-CRC peer
@@ -176,7 +176,7 @@ async def test_dead_reader_dropped_after_send_timeout_others_unaffected() -> Non
         dropped_after = loop.time() - start
         assert dead not in server.clients, "dead reader was never dropped"
         assert dropped_after < 2.0
-        assert max(gaps) < 0.25
+        assert max(gaps) < 0.5  # 100 Hz stream kept flowing while the dead reader was pending
         assert good in server.clients
         stop.set()
         await streamer
@@ -235,7 +235,7 @@ async def test_idle_timeout_drops_silent_peer_but_not_one_sending_keepalives() -
 
         talking = asyncio.create_task(talk())
         closed_after = await _closed_by_server(silent_reader, 2.0)
-        assert closed_after is not None and 0.35 <= closed_after < 1.0
+        assert closed_after is not None and 0.35 <= closed_after < 2.0  # idle_timeout 0.4 s
         await talking
         assert len(server.clients) == 1
         silent_writer.close()

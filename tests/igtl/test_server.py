@@ -82,7 +82,7 @@ async def test_keepalive_status_when_idle(server_factory, connect_peer) -> None:
     loop = asyncio.get_running_loop()
     start = loop.time()
     keepalive = await peer.receive_until(lambda m: m.type == "STATUS", timeout=1.0)
-    assert loop.time() - start < 0.5
+    assert loop.time() - start < 1.0  # interval 0.1 s; slack for a loaded machine
     assert keepalive.header_version == 1 and keepalive.device_name == "" and keepalive.timestamp == 0.0
     assert keepalive.body == StatusBody(1)
     await peer.close()

@@ -157,8 +157,15 @@ async def watch(host: str, port: int, tracker_host: str, tracker_port: int, dura
             and msg.device_name == "RegistrationReport"
             and isinstance(msg.body, StringBody)
         ):
-            with contextlib.suppress(json.JSONDecodeError):
-                state.step = str(json.loads(msg.body.text).get("step", "?"))
+            with contextlib.suppress(json.JSONDecodeError, AttributeError, TypeError):
+                report = json.loads(msg.body.text)
+                state.step = str(report.get("step", "?"))
+                points = report.get("points") or {}
+                if "landmarks" in points and "surface" in points:  # absent when the report was cut to fit
+                    state.landmarks = len(points["landmarks"])
+                    state.surface = len(points["surface"])
+                if report.get("reference_to_ras") is None:
+                    state.registration = {}
 
     service = IgtlClient(host, port, on_message=on_service, send_v2_hello=True)
     tracker = IgtlClient(tracker_host, tracker_port, on_message=on_tracker, send_v2_hello=True)

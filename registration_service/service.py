@@ -237,8 +237,10 @@ class RegistrationService:
             for i, p in enumerate(state.surface)
         )
         frame = {"Frame": frame_of(state.pointer), "Session": state.session_id}
-        messages.append(Message("POINT", LANDMARKS_DEVICE, PointBody(landmark_points), now, frame, 2))
-        messages.append(Message("POINT", SURFACE_DEVICE, PointBody(surface_points), now, frame, 2))
+        # An empty POINT has a zero-length body, which libOpenIGTLink refuses to unpack: send only lists with points.
+        for device, points in ((LANDMARKS_DEVICE, landmark_points), (SURFACE_DEVICE, surface_points)):
+            if points:
+                messages.append(Message("POINT", device, PointBody(points), now, frame, 2))
         text = report_text(workflow.report(), MAX_STRING_BYTES)
         try:
             messages.append(

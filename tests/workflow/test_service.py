@@ -10,6 +10,7 @@ import asyncio
 import json
 from collections.abc import AsyncIterator
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,6 +43,7 @@ class Harness:
         self.tip = np.zeros(3)
         self.visible = True
         self._next_id = 1
+        self.igtl_peers = Path()
 
     async def command(
         self, name: str, legacy: bool = False, **attributes: object
@@ -79,7 +81,7 @@ class Harness:
 
 
 @pytest.fixture
-async def harness(config: ServiceConfig) -> AsyncIterator[Harness]:
+async def harness(config: ServiceConfig, igtl_peers: Path) -> AsyncIterator[Harness]:
     tracker = IgtlServer("127.0.0.1", 0)
     await tracker.start()
     service_config = replace(
@@ -91,6 +93,7 @@ async def harness(config: ServiceConfig) -> AsyncIterator[Harness]:
     service = RegistrationService(service_config)
     await service.start()
     h = Harness(service, tracker)
+    h.igtl_peers = igtl_peers
     await h.client.start()
     await h.client.wait_connected(5)
     streamer = asyncio.get_running_loop().create_task(h.stream())
@@ -102,6 +105,14 @@ async def harness(config: ServiceConfig) -> AsyncIterator[Harness]:
         await h.client.close()
         await service.stop()
         await tracker.close()
+
+
+async def run_peer(*argv: object) -> str:
+    proc = await asyncio.create_subprocess_exec(
+        *map(str, argv), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT
+    )
+    out, _ = await asyncio.wait_for(proc.communicate(), 30)
+    return out.decode(errors="replace")
 
 
 async def wait_for(predicate, timeout: float = 5.0) -> None:  # type: ignore[no-untyped-def]
@@ -118,7 +129,7 @@ async def test_outputs_arrive_on_connect(harness: Harness) -> None:
     report = harness.latest("STRING", "RegistrationReport")
     assert report is not None
     assert json.loads(report.body.text)["status"] == "failed"  # type: ignore[union-attr]
-    assert harness.latest("POINT", "CollectedLandmarks") is not None
+    assert harness.latest("POINT", "CollectedLandmarks") is None  # no points yet: no (empty) list
     assert harness.latest("TRANSFORM", "ReferenceToRas") is None  # nothing registered yet
 
 
@@ -207,6 +218,24 @@ async def test_commands_both_forms_and_collection_over_the_wire(harness: Harness
         await second.close()
     assert points is not None and TIP[2] == -160.0
 
+    # The reference C++ library (header v1 client) receives the current outputs with valid CRCs.
+    output = await run_peer(
+        harness.igtl_peers / "igtl_recv_count",
+        "127.0.0.1",
+        str(harness.service.server.port),
+        "0",
+        "--duration-s",
+        "1.0",
+    )
+    lines = [line for line in output.splitlines() if line.startswith("#")]
+    transform = next(line for line in lines if 'device="ReferenceToRas"' in line)
+    assert "type=TRANSFORM" in transform and "crc=ok" in transform.lower() and "hv=1" in transform
+    m34 = np.array([float(v) for v in transform.split("m34=")[1].split()[0].split(",")]).reshape(3, 4)
+    np.testing.assert_allclose(m34, TRUE_REFERENCE_TO_RAS[:3], atol=0.5)
+    assert any('type=POINT device="CollectedLandmarks"' in line and "points=4" in line for line in lines)
+    assert any('type=STRING device="RegistrationReport"' in line for line in lines), output
+    assert "exit=0" in output.splitlines()[-1]
+
 
 async def test_malformed_commands_fail_under_their_id(harness: Harness) -> None:
     from protocols.igtl.codec import CommandBody, StringBody
@@ -226,3 +255,22 @@ async def test_malformed_commands_fail_under_their_id(harness: Harness) -> None:
     command_id, result = parse_command_reply(reply)
     assert command_id == 42 and reply.device_name == "ACK_42" and not result.ok
     assert harness.service.workflow.state.landmarks == {}
+
+
+async def test_inputs_from_the_reference_cpp_library(harness: Harness) -> None:
+    workflow = harness.service.workflow
+    port = str(harness.service.server.port)
+    send = harness.igtl_peers / "igtl_send"
+    # The library's POINT carries 2 points: too few for a plan, refused with nothing changed.
+    await run_peer(
+        send, "127.0.0.1", port, "--types", "POINT", "--device", "PlannedLandmarks", "--count", "1"
+    )
+    await wait_for(lambda: any("PlannedLandmarks" in w for w in workflow.report()["warnings"]))
+    assert workflow.state.planned is None
+    # Its POLYDATA is a unit cube of 6 quads: accepted and fan-triangulated into 12 triangles.
+    await run_peer(send, "127.0.0.1", port, "--types", "POLYDATA", "--device", "Model", "--count", "1")
+    await wait_for(
+        lambda: workflow.state.model is not None and workflow.state.model.source == "POLYDATA Model", 10
+    )
+    assert workflow.state.model is not None
+    assert workflow.state.model.vertices.shape == (8, 3) and workflow.state.model.triangles.shape == (12, 3)

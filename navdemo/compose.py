@@ -12,8 +12,8 @@ from the container network to one host is:
    ``--port`` becomes the service's own local port;
 4. a path inside a named volume's mount point (``/var/lib/navreg/sessions/...``) moves to a local folder
    chosen for that volume;
-5. relative paths (``configs/sim.yaml``) are left alone: the processes run in the project root, which is
-   the image's WORKDIR;
+5. relative paths (``configs/sim.yaml``) are left alone: the processes run in the project root (the
+   folder with docker-compose.yml and configs/, as the image's WORKDIR /app is);
 6. ``environment`` is added to the current environment.
 
 Each (service, container port) gets its own free ephemeral local port by default, or the same number
@@ -33,7 +33,16 @@ from typing import Any
 
 import yaml
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
+
+def find_project_root() -> Path:
+    """The folder holding docker-compose.yml and configs/: the source tree this package lives in (an
+    editable install), else the current folder (the image's WORKDIR /app, where the package is installed
+    into site-packages)."""
+    source = Path(__file__).resolve().parent.parent
+    return source if (source / "docker-compose.yml").is_file() else Path.cwd()
+
+
+PROJECT_ROOT = find_project_root()
 COMPOSE_FILE = PROJECT_ROOT / "docker-compose.yml"
 LOOPBACK = "127.0.0.1"
 OWN_HOSTS = frozenset({"0.0.0.0", "127.0.0.1", "localhost", "::", "[::]"})

@@ -100,7 +100,9 @@ def write_phantom_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray) -
 
 
 def bundled_model() -> Path:
-    return Path(__file__).resolve().parent.parent / "registration_service" / "data" / "ProximalFemur.ply"
+    import registration_service
+
+    return Path(registration_service.__file__).resolve().parent / "data" / "ProximalFemur.ply"
 
 
 class Demo:

@@ -272,3 +272,22 @@ def test_navdemo_version_and_help(venv_bin: Path) -> None:
     result = subprocess.run([str(venv_bin / "navdemo"), "--help"], capture_output=True, text=True, timeout=60)
     for option in ("--model", "--landmarks", "--surface-points", "--seed", "--out", "--standard-ports", "-v"):
         assert option in result.stdout
+
+
+def test_project_root_outside_the_source_tree(tmp_path: Path) -> None:
+    """Installed into site-packages (as in the image), navdemo finds docker-compose.yml and configs/ in
+    the current folder (the image's WORKDIR)."""
+    import shutil
+
+    site = tmp_path / "site"
+    shutil.copytree(ROOT / "navdemo", site / "navdemo", ignore=shutil.ignore_patterns("__pycache__"))
+    code = "from navdemo.compose import PROJECT_ROOT, COMPOSE_FILE; print(PROJECT_ROOT); print(COMPOSE_FILE.is_file())"
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert result.stdout.split() == [str(ROOT), "True"], result.stderr
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert result.stdout.split() == [str(tmp_path), "False"], result.stderr

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +30,8 @@ from .registration_sim import PATCH_RADIUS_MM, TRACKER_NOISE_MM, Protocol, load_
 from .registration_slicer import model_polydata, slicerigt_register
 
 FloatArray = NDArray[np.float64]
+T = TypeVar("T")
+TIMING_REPEATS = 3
 TRIALS = int(os.environ.get("NAVREG_BENCH_TRIALS", "400"))
 SEED = 20261212
 SUCCESS_MM = 2.0
@@ -43,6 +48,7 @@ SCENARIOS = [  # (name, landmark error mm, surface points, outlier fraction)
 class MethodRecord:
     errors: list[FloatArray] = field(default_factory=list)  # per trial, per target (mm)
     times_ms: list[float] = field(default_factory=list)
+    cpu_ms: list[float] = field(default_factory=list)
     tables: list[dict[str, float]] = field(default_factory=list)
 
     def summary(self) -> dict[str, float]:
@@ -55,8 +61,20 @@ class MethodRecord:
             "p95": float(np.percentile(errors, 95)),
             "success": float(np.mean(errors.max(axis=1) < SUCCESS_MM)),
             "time_ms": float(np.median(self.times_ms)) if self.times_ms else float("nan"),
+            "cpu_ms": float(np.median(self.cpu_ms)) if self.cpu_ms else float("nan"),
             **{f"table_{k}": v for k, v in table.items()},
         }
+
+
+def _timed(call: Callable[[], T]) -> tuple[T, float, float]:
+    """The call's result, its wall and its process CPU time in ms: the fastest of identical runs (shared machine)."""
+    best = best_cpu = float("inf")
+    for _ in range(TIMING_REPEATS):
+        started, started_cpu = time.perf_counter(), time.process_time()
+        value = call()
+        best = min(best, (time.perf_counter() - started) * 1e3)
+        best_cpu = min(best_cpu, (time.process_time() - started_cpu) * 1e3)
+    return value, best, best_cpu
 
 
 def run() -> str:
@@ -78,16 +96,19 @@ def run() -> str:
         expected_rms, measured_rms, paper_metric, worst_error = [], [], [], []
         for _ in range(TRIALS):
             trial = protocol.trial(rng, count, landmark_error, outlier_fraction)
-            started = time.perf_counter()
-            result = register_surface(
-                model,
-                trial.surface_measured,
-                trial.landmarks_measured,
-                trial.landmarks_planned,
-                tracker_noise_mm=TRACKER_NOISE_MM,
-                landmark_error_mm=landmark_error,
+            result, took, cpu = _timed(
+                partial(
+                    register_surface,
+                    model,
+                    trial.surface_measured,
+                    trial.landmarks_measured,
+                    trial.landmarks_planned,
+                    tracker_noise_mm=TRACKER_NOISE_MM,
+                    landmark_error_mm=landmark_error,
+                )
             )
-            ours.times_ms.append((time.perf_counter() - started) * 1e3)
+            ours.times_ms.append(took)
+            ours.cpu_ms.append(cpu)
             errors = protocol.target_errors(result.matrix, trial.true_matrix)
             ours.errors.append(errors)
             ours.tables.append(result.surface_distance_mm)
@@ -103,11 +124,17 @@ def run() -> str:
             paper_metric.append(result.surface_distance_mm["mean"])
             worst_error.append(float(errors.max()))
 
-            started = time.perf_counter()
-            matrix = slicerigt_register(
-                polydata, trial.surface_measured, trial.landmarks_measured, trial.landmarks_planned
+            matrix, took, cpu = _timed(
+                partial(
+                    slicerigt_register,
+                    polydata,
+                    trial.surface_measured,
+                    trial.landmarks_measured,
+                    trial.landmarks_planned,
+                )
             )
-            slicer.times_ms.append((time.perf_counter() - started) * 1e3)
+            slicer.times_ms.append(took)
+            slicer.cpu_ms.append(cpu)
             slicer.errors.append(protocol.target_errors(matrix, trial.true_matrix))
             mapped = trial.surface_measured @ matrix[:3, :3].T + matrix[:3, 3]
             distances = surface_distances(model, mapped)
@@ -152,8 +179,8 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
         f"targets (50 spread over the bone surface + the centre of the bone). {TRIALS} trials per scenario, seed "
         f"{SEED}; every method sees the same trials. Success = every target < {SUCCESS_MM:g} mm in that trial.",
         "",
-        "| scenario | method | median TRE | p95 TRE | success | warm ms/registration |",
-        "|---|---|---|---|---|---|",
+        "| scenario | method | median TRE | p95 TRE | success | warm ms/registration (wall) | CPU ms |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         for key, label in (
@@ -162,7 +189,7 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
             ("floor", "perfect correspondences"),
         ):
             s = row[key]
-            timing = f"{s['time_ms']:.2f}" if np.isfinite(s["time_ms"]) else "-"
+            timing = f"{s['time_ms']:.2f} | {s['cpu_ms']:.2f}" if np.isfinite(s["time_ms"]) else "- | -"
             out.append(
                 f"| {row['name']} | {label} | {s['median']:.3f} mm | {s['p95']:.3f} mm | {s['success']:.1%} | {timing} |"
             )
@@ -246,8 +273,11 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
     out += [f"| {label} | {'PASS' if ok else 'MISS'} | {value} |" for label, ok, value in checks]
     out += [
         "",
-        f"Model preparation (normals, areas, open3d RaycastingScene BVH): {prep_ms:.0f} ms median of 5. Times are "
-        "wall clock per call on this machine with the model already prepared; SlicerIGT's include building its "
-        "vtkCellLocator, which it does on every run.",
+        f"Model preparation (normals, areas, open3d RaycastingScene BVH): {prep_ms:.0f} ms median of 5. "
+        "Registration times are wall clock per call with the model already prepared, the median over trials of "
+        f"the fastest of {TIMING_REPEATS} identical runs (the 2-core machine is shared with other work; CPU ms is "
+        "the process CPU time of the same runs, less sensitive to that load); "
+        "SlicerIGT's include building its vtkCellLocator, which it does on every run. Speed-up = ratio of the "
+        "medians in the same scenario.",
     ]
     return "\n".join(out)

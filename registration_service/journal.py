@@ -75,7 +75,7 @@ class Journal:
         os.ftruncate(fd, contents.valid_bytes)
         os.lseek(fd, 0, os.SEEK_END)
         os.fsync(fd)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
         return cls(path, fd), contents.records
 
     def append(self, record: Mapping[str, Any]) -> None:
@@ -99,7 +99,7 @@ class Journal:
             self._fd = -1
 
 
-def _fsync_dir(folder: Path) -> None:
+def fsync_dir(folder: Path) -> None:
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:

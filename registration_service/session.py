@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from registration_service.journal import Journal, JournalError
+from registration_service.journal import Journal, JournalError, fsync_dir
 
 logger = logging.getLogger(__name__)
 
@@ -251,6 +251,7 @@ class Session:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, self.folder / name)
+        fsync_dir(self.folder)  # the rename must be durable before a journal record names the file
         return name
 
     def close(self, finished: bool) -> None:

@@ -1,7 +1,8 @@
 """Asyncio OpenIGTLink server behaving like PlusServer towards its clients (openigtlink-plus.md §2.1, §2.5).
 
-One :class:`asyncio.Protocol` per client, so the send path is a plain ``transport.write`` of bytes encoded
-once per header version: no task or queue per message. Each client has
+One :class:`asyncio.Protocol` per client, so the send path only appends bytes (encoded once per header
+version) to the client's staging list; one callback per event-loop iteration writes each client's staged
+bytes with a single ``transport.write``. No task or queue per message. Each client has
 
 * a reliable FIFO (command replies, initial state) that is never dropped, and
 * a stream slot per ``(type, device)`` that keeps only the newest message while the socket is congested.
@@ -113,6 +114,7 @@ class ClientConnection(asyncio.Protocol):
         )
 
     def send_stream_bytes(self, key: tuple[str, str], data: bytes) -> None:
+        """Stream already-encoded bytes; ``key`` is the (type, device) whose newest message is kept."""
         if self.closed:
             return
         if not (self._paused or self._reliable or self._stream):

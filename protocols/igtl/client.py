@@ -32,6 +32,9 @@ logger = logging.getLogger(__name__)
 ClientMessageCallback = Callable[[Message], "Awaitable[None] | None"]
 ClientEventCallback = Callable[[], "Awaitable[None] | None"]
 _READ_SIZE = 1 << 16
+#: A connection that lasted this long resets the back-off; one dropped sooner keeps doubling it, so a
+#: server that accepts and closes at once is not hammered.
+_STABLE_CONNECTION_S = 1.0
 
 
 def v2_hello_message() -> Message:
@@ -170,9 +173,12 @@ class IgtlClient:
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, self.backoff_max)
                 continue
-            delay = self.backoff_initial
             self.failed_attempts = 0
+            loop = asyncio.get_running_loop()
+            connected_at = loop.time()
             await self._serve(reader, writer)
+            if loop.time() - connected_at >= _STABLE_CONNECTION_S:
+                delay = self.backoff_initial  # a real session ended: come back quickly
             if not self._closing:
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, self.backoff_max)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -216,3 +217,32 @@ async def test_slow_handler_backpressure_does_not_drop_a_busy_client() -> None:
         writer.write(one[500:])
         await _wait_for(lambda: len(handled) == 2001, timeout=10.0)
         writer.close()
+
+
+async def test_server_that_drops_mid_message_gets_backed_off_reconnects_without_busy_loop() -> None:
+    half = encode_message(transform_message("A", np.eye(4)))[:70]
+    accepted: list[float] = []
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        accepted.append(asyncio.get_running_loop().time())
+        writer.write(half)
+        await writer.drain()
+        writer.close()
+
+    server = await asyncio.start_server(handle, "127.0.0.1", 0)
+    client = IgtlClient(
+        "127.0.0.1", server.sockets[0].getsockname()[1], backoff_initial=0.05, backoff_max=0.4
+    )
+    await client.start()
+    try:
+        await _wait_for(lambda: len(accepted) >= 2)
+        cpu_before = time.process_time()
+        await asyncio.sleep(1.5)
+        cpu = time.process_time() - cpu_before
+        gaps = [b - a for a, b in zip(accepted, accepted[1:], strict=False)]
+        assert len(accepted) <= 10, f"reconnected {len(accepted)} times: back-off not applied"
+        assert max(gaps[-2:]) >= 0.3  # grew to the 0.4 s cap
+        assert cpu < 0.1
+    finally:
+        await client.close()
+        server.close()

@@ -74,6 +74,15 @@ async def test_full_workflow_recovers_ground_truth(
     tre = np.linalg.norm(mapped[:, :3] - femur_vertices, axis=1)
     assert tre.mean() < 0.5, tre.mean()
 
+    quick = await run(workflow, "RegisterSurface", MaxIterations=2, Robust="false", ToleranceMm=0.5)
+    assert int(quick.metadata["Iterations"]) <= 2, quick.message
+    if not quick.ok:  # a result that fails its gates never replaces the current registration
+        np.testing.assert_array_equal(workflow.state.reference_to_ras, matrix)
+        assert workflow.report()["failed_attempts"][-1]["step"] == "surface"
+    else:
+        assert workflow.state.surface_result is not None
+        assert workflow.state.surface_result["options"]["robust"] is False
+
     report_reply = await run(workflow, "GetReport")
     report = json.loads(report_reply.message)
     assert report["status"] == "ok"
@@ -95,7 +104,9 @@ async def test_full_workflow_recovers_ground_truth(
 
     from registration_service.io.transforms import read_itk_transform
 
-    np.testing.assert_allclose(read_itk_transform(folder / "ReferenceToRas.h5"), matrix, atol=1e-6)
+    np.testing.assert_allclose(
+        read_itk_transform(folder / "ReferenceToRas.h5"), workflow.state.reference_to_ras, atol=1e-6
+    )
 
 
 async def test_resume_after_restart_and_reset_keeps_old_session(

@@ -228,9 +228,9 @@ async def test_commands_both_forms_and_collection_over_the_wire(harness: Harness
         "1.0",
     )
     lines = [line for line in output.splitlines() if line.startswith("#")]
-    transform = next(line for line in lines if 'device="ReferenceToRas"' in line)
-    assert "type=TRANSFORM" in transform and "crc=ok" in transform.lower() and "hv=1" in transform
-    m34 = np.array([float(v) for v in transform.split("m34=")[1].split()[0].split(",")]).reshape(3, 4)
+    cpp_line = next(line for line in lines if 'device="ReferenceToRas"' in line)
+    assert "type=TRANSFORM" in cpp_line and "crc=ok" in cpp_line.lower() and "hv=1" in cpp_line
+    m34 = np.array([float(v) for v in cpp_line.split("m34=")[1].split()[0].split(",")]).reshape(3, 4)
     np.testing.assert_allclose(m34, TRUE_REFERENCE_TO_RAS[:3], atol=0.5)
     assert any('type=POINT device="CollectedLandmarks"' in line and "points=4" in line for line in lines)
     assert any('type=STRING device="RegistrationReport"' in line for line in lines), output

@@ -104,8 +104,10 @@ async def test_full_workflow_recovers_ground_truth(
 
     from registration_service.io.transforms import read_itk_transform
 
+    current = workflow.state.reference_to_ras
+    assert current is not None
     np.testing.assert_allclose(
-        read_itk_transform(folder / "ReferenceToRas.h5"), workflow.state.reference_to_ras, atol=1e-6
+        np.asarray(read_itk_transform(folder / "ReferenceToRas.h5"), dtype=float), current, atol=1e-6
     )
 
 

@@ -287,3 +287,39 @@ async def test_reply_goes_only_to_the_sender(server_factory, connect_peer) -> No
         await other.receive_until(lambda m: m.type == "RTS_COMMAND", timeout=0.3)
     await sender.close()
     await other.close()
+
+
+async def test_broadcast_encodes_once_per_header_version(server_factory, connect_peer, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import protocols.igtl.server as server_module
+
+    server = await server_factory(keepalive_interval=10.0)
+    peers = [await connect_peer(server.port) for _ in range(5)]
+    await _wait_for(lambda: len(server.clients) == 5)
+    for client in server.clients[:2]:
+        client.header_version = 2
+    calls: list[int] = []
+    real_encode = server_module.encode_message
+
+    def counting_encode(msg: Message) -> bytes:
+        calls.append(msg.header_version)
+        return real_encode(msg)
+
+    monkeypatch.setattr(server_module, "encode_message", counting_encode)
+    server.broadcast(transform_message("StylusToTracker", _pose(3.0), 5.0))
+    assert sorted(calls) == [1, 2]
+    for peer in peers:
+        msg = await peer.receive_until(lambda m: m.type == "TRANSFORM")
+        assert isinstance(msg.body, TransformBody) and msg.body.matrix[0, 3] == 3.0
+
+
+async def test_send_adapts_to_the_client_header_version(server_factory, connect_peer) -> None:  # type: ignore[no-untyped-def]
+    server = await server_factory(keepalive_interval=10.0)
+    peer = await connect_peer(server.port)
+    await _wait_for(lambda: len(server.clients) == 1)
+    conn = server.clients[0]
+    conn.send(transform_message("ReferenceToRas", _pose(1.0), header_version=2))
+    conn.send_stream(transform_message("StylusToTracker", _pose(2.0), header_version=2))
+    first = await peer.receive_until(lambda m: m.device_name == "ReferenceToRas")
+    second = await peer.receive_until(lambda m: m.device_name == "StylusToTracker")
+    assert first.header_version == second.header_version == 1
+    assert first.metadata == second.metadata == {}

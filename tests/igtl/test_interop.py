@@ -287,3 +287,36 @@ def test_pyigtl_client_receives_our_transform_stream(tmp_path: Path) -> None:
     finally:
         proc.kill()
         proc.wait(5)
+
+
+async def test_our_client_sends_to_cpp_receiver(igtl_peers: Path) -> None:
+    """igtl_recv_count --listen checks what our client sends (the v2 hello first, then pushed data)."""
+    port = free_port()
+    proc = await asyncio.create_subprocess_exec(
+        str(igtl_peers / "igtl_recv_count"), "127.0.0.1", str(port), "5", "--listen",
+        stdout=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    client = IgtlClient("127.0.0.1", port, backoff_initial=0.02, backoff_max=0.1)
+    await client.start()
+    try:
+        await client.wait_connected(5.0)
+        element = PointElement("Landmark-1", (10.0, -20.0, 30.5), "Planned", (0, 255, 0, 255))
+        await client.send(Message("POINT", "PlannedLandmarks", PointBody((element,))))
+        mesh = PolyDataBody(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0.0]]), polygons=((0, 1, 2),))
+        await client.send(Message("POLYDATA", "Model", mesh))
+        await client.send(Message("STRING", "CMD_3", StringBody('<Command Name="GetStatus" />')))
+        pose = np.eye(4)
+        pose[:3, 3] = [1.0, 2.0, 3.0]
+        await client.send(transform_message("PointerToRas", pose, 5.0, header_version=1))
+        out, _ = await asyncio.wait_for(proc.communicate(), 10)
+    finally:
+        await client.close()
+    text = out.decode()
+    lines = text.splitlines()
+    assert proc.returncode == 0, text
+    assert "SUMMARY received=5 crc_fail=0" in lines[-1]
+    assert 'type=STATUS device=""' in lines[0] and "hv=2" in lines[0] and "crc=ok" in lines[0]
+    assert "lib=ok points=1 [Landmark-1 grp=Planned pos=10,-20,30.5 r=0]" in lines[1]
+    assert "lib=ok npoints=3 p0=0,0,0 nvertices=0 nlines=0 npolygons=1 polygons0=[0,1,2]" in lines[2]
+    assert 'device="CMD_3"' in lines[3] and 'string="<Command Name="GetStatus" />"' in lines[3]
+    assert "lib=ok m34=1,0,0,1,0,1,0,2,0,0,1,3" in lines[4]

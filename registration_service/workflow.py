@@ -334,13 +334,21 @@ class Workflow:
         self._outputs_changed()
 
     # -- collection --------------------------------------------------------------------------
+    @property
+    def _has_tip(self) -> bool:
+        return pointer_is_tip(self.state.pointer) or self.state.tip_calibration is not None
+
     def _tip(self, pointer_pose: np.ndarray) -> np.ndarray:
+        if pointer_is_tip(self.state.pointer):
+            return pointer_pose[
+                :3, 3
+            ].copy()  # e.g. StylusTipToReference: the tracker applied the tip already
         tip = self.state.tip_calibration
         assert tip is not None
         return (pointer_pose @ tip)[:3, 3]
 
     def _require_collectable(self) -> None:
-        if self.state.tip_calibration is None:
+        if not self._has_tip:
             raise CommandFailed(
                 "no stylus tip calibration: run StartPivotCalibration/StopPivotCalibration "
                 "or set tip_calibration in the config"
@@ -431,7 +439,7 @@ class Workflow:
             raise CommandFailed(f"MinDistanceMm must be in (0, 1000], got {distance}")
         if self.state.model is None:
             raise CommandFailed("no model loaded: send POLYDATA 'Model' or SetModel File=...")
-        if self.state.tip_calibration is None:
+        if not self._has_tip:
             raise CommandFailed("no stylus tip calibration: run a pivot calibration first")
         if self._pivot is not None:
             raise CommandFailed("pivot calibration in progress: StopPivotCalibration first")
@@ -454,7 +462,7 @@ class Workflow:
         if self._pivot is not None:
             self._pivot.offer(pose.matrix)
         distance = self._sampling_min_distance
-        if distance is None or self.state.tip_calibration is None:
+        if distance is None or not self._has_tip:
             return
         reference = self.poses.latest(self.state.reference)
         if (
@@ -688,6 +696,11 @@ class Workflow:
 
     # -- pivot calibration -------------------------------------------------------------------
     def start_pivot(self) -> Outcome:
+        if pointer_is_tip(self.state.pointer):
+            raise CommandFailed(
+                f"pointer {self.state.pointer} is already the tip: select the marker transform "
+                "(SelectTools Pointer=StylusToReference) to calibrate"
+            )
         if self._pivot is not None:
             raise CommandFailed("pivot calibration already running")
         if self._sampling_min_distance is not None:
@@ -891,6 +904,12 @@ def report_text(report: dict[str, Any], max_bytes: int | None = None, *, escaped
     return json.dumps(compact, allow_nan=False)
 
 
+def pointer_is_tip(pointer: str) -> bool:
+    """True when the pointer transform is already the tip (``…TipTo…``, e.g. StylusTipToReference)."""
+    source, sep, _ = pointer.rpartition("To")
+    return bool(sep) and source.endswith("Tip")
+
+
 def frame_of(pointer: str) -> str:
     """The frame collected points live in: the ``To`` part of the pointer transform name."""
     _, sep, frame = pointer.rpartition("To")
@@ -949,7 +968,9 @@ def session_report(state: SessionState, config: ServiceConfig) -> dict[str, Any]
         "tools": {"pointer": state.pointer, "reference": state.reference},
         "tip_calibration": {
             "matrix": None if state.tip_calibration is None else _matrix_list(state.tip_calibration),
-            "source": state.tip_calibration_source or None,
+            "source": "tracker (pointer is a tip transform)"
+            if pointer_is_tip(state.pointer)
+            else (state.tip_calibration_source or None),
             "pivot": state.pivot_result,
         },
         "inputs": {

@@ -408,3 +408,18 @@ def test_regctl_watch_shows_tools_and_outputs(stack: Stack) -> None:
     assert done.returncode == 0, done.stderr
     last = done.stdout.decode().strip().splitlines()[-1]
     assert "StylusToReference=OK" in last and "landmarks" in last
+
+
+def test_tip_transform_as_pointer_needs_no_tip_offset(stack: Stack, femur: tuple[np.ndarray, Path]) -> None:
+    vertices, _ = femur
+    stack.ok("Reset")
+    planned = plan(stack, vertices)
+    stack.sim.place_tip(planned[0])
+    marker = np.fromstring(stack.ok("CollectLandmark", Index=1)["metadata"]["Position"], sep=" ")
+    stack.ok("SelectTools", Pointer="StylusTipToReference")
+    try:
+        stack.fail("StartPivotCalibration", "already the tip")
+        tip = np.fromstring(stack.ok("CollectLandmark", Index=1)["metadata"]["Position"], sep=" ")
+    finally:
+        stack.ok("SelectTools", Pointer="StylusToReference")
+    assert np.linalg.norm(tip - marker) < 1.0, (tip, marker)

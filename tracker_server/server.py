@@ -24,6 +24,9 @@ from tracker_server.transport import Transport, open_transport
 
 logger = logging.getLogger(__name__)
 
+#: Stream slot of the per-frame TRANSFORM bundle in each client's send queue.
+FRAME_STREAM = ("TRANSFORM", "")
+
 
 class TrackerServer:
     """Owns the IGTL server, the publisher and the NDI session. Use :meth:`start` / :meth:`close`."""
@@ -109,9 +112,12 @@ class TrackerServer:
             return
         versions = {client.header_version for client in clients}
         encoded = self.publisher.encode(selected, frame.acquired_utc, 1 in versions, 2 in versions)
-        for key, v1, v2 in encoded:
-            for client in clients:
-                client.send_stream_bytes(key, v2 if client.header_version == 2 else v1)
+        # One write per client per frame: all names of the frame together, so a congested client keeps
+        # only the newest whole frame (PLUS's MaxNumberOfIgtlMessagesToSend="1").
+        bundle_v1 = b"".join(v1 for _, v1, _ in encoded)
+        bundle_v2 = b"".join(v2 for _, _, v2 in encoded)
+        for client in clients:
+            client.send_stream_bytes(FRAME_STREAM, bundle_v2 if client.header_version == 2 else bundle_v1)
         self.messages_sent += len(encoded) * len(clients)
 
     # --------------------------------------------------------------- commands

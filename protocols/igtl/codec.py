@@ -122,9 +122,16 @@ def _utf8(text: str, what: str) -> bytes:
         raise IgtlError(f"{what} {text!r} cannot be encoded as UTF-8 ({exc.reason})") from None
 
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _check_finite(values: np.ndarray, what: str) -> None:
-    if not np.isfinite(values).all():
-        raise IgtlError(f"{what} must be finite numbers (no NaN or infinity)")
+    """Every value must be finite and fit the wire's float32 (a larger value would arrive as infinity)."""
+    # One reduction: NaN fails the comparison too.
+    if values.size and not np.abs(values).max() <= _FLOAT32_MAX:
+        if not np.isfinite(values).all():
+            raise IgtlError(f"{what} must be finite numbers (no NaN or infinity)")
+        raise IgtlError(f"{what} exceeds the float32 range of the wire format")
 
 
 def _readonly_float_array(value: Any, shape: tuple[int, ...] | None, what: str) -> np.ndarray:
@@ -216,8 +223,10 @@ class PointElement:
             raise IgtlError(f"POINT element {self.name!r}: position needs 3 coordinates")
         if len(rgba) != 4 or not all(0 <= v <= 255 for v in rgba):
             raise IgtlError(f"POINT element {self.name!r}: rgba needs 4 values in 0..255")
-        if not all(math.isfinite(v) for v in (*position, diameter)):
-            raise IgtlError(f"POINT element {self.name!r}: position and diameter must be finite")
+        if not all(math.isfinite(v) and abs(v) <= _FLOAT32_MAX for v in (*position, diameter)):
+            raise IgtlError(
+                f"POINT element {self.name!r}: position and diameter must be finite float32 values"
+            )
         for text, size, what in (
             (self.name, 64, "name"),
             (self.group, 32, "group"),

@@ -269,6 +269,9 @@ def test_messages_before_a_bad_header_are_delivered_first() -> None:
     [
         lambda: TransformBody(np.full((4, 4), np.nan)),
         lambda: TransformBody(np.eye(3)),
+        lambda: TransformBody(np.diag([1e39, 1.0, 1.0, 1.0])),
+        lambda: PointElement("p", (1e300, 2.0, 3.0)),
+        lambda: PolyDataBody(np.full((2, 3), 1e40)),
         lambda: TransformBody(np.ones((4, 4))),
         lambda: TransformBody("abc"),  # type: ignore[arg-type]
         lambda: StatusBody(70000),

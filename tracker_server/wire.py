@@ -16,7 +16,6 @@ from protocols.igtl.codec import HEADER_SIZE, Message, TransformBody, encode_mes
 from protocols.igtl.crc64 import crc64
 
 _HEADER = struct.Struct(">H12s20sQQQ")
-_MATRIX = struct.Struct(">12f")
 _CONTENT_SIZE = 48
 _EXT_SIZE = 12
 
@@ -47,7 +46,7 @@ class TransformEncoder:
     @staticmethod
     def content(matrix: np.ndarray) -> bytes:
         """The 12 float32 of the upper 3x4, column-major (openigtlink-plus.md §1.6)."""
-        return _MATRIX.pack(*matrix[:3, :4].T.ravel().tolist())
+        return matrix[:3, :4].astype(">f4").tobytes(order="F")
 
     def v1(self, content: bytes, timestamp: float) -> bytes:
         stamp = timestamp_to_wire(timestamp)

@@ -204,6 +204,8 @@ class IgtlClient:
             await self._read_loop(reader)
         except (OSError, IgtlError, asyncio.TimeoutError, asyncio.IncompleteReadError) as exc:
             logger.info("connection to %s:%d lost: %s", self.host, self.port, exc or type(exc).__name__)
+        except Exception:  # a defect must not end the reconnect loop
+            logger.exception("connection to %s:%d failed unexpectedly", self.host, self.port)
         finally:
             self.connected = False
             self._connected_event.clear()

@@ -370,15 +370,7 @@ class NdiSession:
     # ------------------------------------------------------------------ tracking
 
     def poll(self) -> TrackingReply:
-        reply_kind = self._config.device.tracking_reply
-        reply = self.command(reply_kind, "0801")
-        if reply_kind == "BX":
-            if not isinstance(reply, BinaryReply):
-                raise SessionError(f"BX: expected a binary reply, got {reply!r}")
-            return parse_bx_body(reply.payload)
-        if not isinstance(reply, TextReply):
-            raise SessionError(f"TX: expected a text reply, got {reply!r}")
-        return parse_tx(reply.text)
+        return self._tracking_from(self.command(self._config.device.tracking_reply, "0801"))
 
     def frame_from_reply(self, reply: TrackingReply) -> TrackerFrame:
         """Map handles to configured tools; stamped with the arrival time of the reply's last byte."""
@@ -453,12 +445,35 @@ class NdiSession:
 
     # ------------------------------------------------------------------ asyncio variant
 
-    async def _command_async(self, name: str, params: str, fd: int) -> Reply:
-        """:meth:`command` on the event loop: the reply is read when the fd becomes readable."""
+    def _check_reply(self, name: str, params: str, reply: Reply) -> Reply:
+        if isinstance(reply, ErrorReply):
+            raise NdiDeviceError(reply.code, f"{name}:{params} -> {reply.text}")
+        if isinstance(reply, ResetReply):
+            raise DeviceResetError(f"device reset itself (RESET in reply to {name})")
+        return reply
+
+    def _tracking_from(self, reply: Reply) -> TrackingReply:
+        reply_kind = self._config.device.tracking_reply
+        if reply_kind == "BX":
+            if not isinstance(reply, BinaryReply):
+                raise SessionError(f"BX: expected a binary reply, got {reply!r}")
+            return parse_bx_body(reply.payload)
+        if not isinstance(reply, TextReply):
+            raise SessionError(f"TX: expected a text reply, got {reply!r}")
+        return parse_tx(reply.text)
+
+    async def _poll_async(self, fd: int) -> float:
+        """One tracking poll on the event loop; returns the seconds to wait before the next one.
+
+        The reply is parsed and published inside the fd's read callback, so nothing else the loop has
+        queued runs between the reply's last byte and the TRANSFORMs leaving.
+        """
         loop = asyncio.get_running_loop()
-        future: asyncio.Future[Reply] = loop.create_future()
+        name = self._config.device.tracking_reply
+        future: asyncio.Future[float] = loop.create_future()
         framer = self._framer
         framer.clear()
+        poll_started = time.perf_counter()
 
         def readable() -> None:
             if future.done():
@@ -468,11 +483,14 @@ class NdiSession:
                 if not data:
                     return
                 frames = framer.feed(data)
-                if frames:
-                    self._reply_end_utc = self._clock()
-                    self._reply_end_perf = time.perf_counter()
-                    framer.clear()
-                    future.set_result(parse_reply(frames[0]))
+                if not frames:
+                    return
+                self._reply_end_utc = self._clock()
+                self._reply_end_perf = time.perf_counter()
+                framer.clear()
+                reply = self._tracking_from(self._check_reply(name, "0801", parse_reply(frames[0])))
+                self._bad_replies = 0
+                future.set_result(self._handle_tracking(reply, poll_started))
             except Exception as exc:  # handed to the awaiting coroutine
                 future.set_exception(exc)
 
@@ -483,42 +501,25 @@ class NdiSession:
         loop.add_reader(fd, readable)
         timer = loop.call_later(self._timeout, timed_out)
         try:
-            self._transport.write(build_command(name, params))
-            reply = await future
+            self._transport.write(build_command(name, "0801"))
+            return await future
         finally:
             timer.cancel()
             loop.remove_reader(fd)
-        if isinstance(reply, ErrorReply):
-            raise NdiDeviceError(reply.code, f"{name}:{params} -> {reply.text}")
-        if isinstance(reply, ResetReply):
-            raise DeviceResetError(f"device reset itself (RESET in reply to {name})")
-        return reply
 
     async def track_async(self) -> None:
         """:meth:`track` as a coroutine: no thread hand-off between the reply and the publisher."""
         fd = self._transport.fileno()
-        reply_kind = self._config.device.tracking_reply
         self._last_frame = None
         self._bad_replies = 0
         while not self._stop.is_set():
-            poll_started = time.perf_counter()
             try:
-                raw = await self._command_async(reply_kind, "0801", fd)
-                if reply_kind == "BX":
-                    if not isinstance(raw, BinaryReply):
-                        raise SessionError(f"BX: expected a binary reply, got {raw!r}")
-                    reply = parse_bx_body(raw.payload)
-                else:
-                    if not isinstance(raw, TextReply):
-                        raise SessionError(f"TX: expected a text reply, got {raw!r}")
-                    reply = parse_tx(raw.text)
-                self._bad_replies = 0
+                delay = await self._poll_async(fd)
             except (NdiDeviceError, DeviceResetError, TransportError, ReplyTimeout):
                 raise
             except (NdiProtocolError, SessionError) as exc:
                 self._bad_reply(exc)
                 continue
-            delay = self._handle_tracking(reply, poll_started)
             await asyncio.sleep(max(delay, 0.0))
 
     async def run_async(self) -> None:

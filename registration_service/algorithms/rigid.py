@@ -31,14 +31,14 @@ def skew(vectors: FloatArray) -> FloatArray:
 
 
 def rotation_from_vector(rotvec: FloatArray) -> FloatArray:
-    """Rodrigues' formula for (..., 3) rotation vectors (radians), shape (..., 3, 3)."""
-    angle = np.linalg.norm(rotvec, axis=-1)[..., None, None]
-    k = skew(rotvec)
-    small = angle < 1e-12
-    safe = np.where(small, 1.0, angle)
-    sin_term = np.where(small, 1.0, np.sin(safe) / safe)
-    cos_term = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
-    return np.eye(3) + sin_term * k + cos_term * (k @ k)
+    """Rodrigues' formula for (..., 3) rotation vectors (radians): cos θ I + sin θ [k]x + (1 − cos θ) k kᵀ."""
+    angle = np.sqrt((rotvec**2).sum(axis=-1))
+    axis = rotvec / np.where(angle > 1e-300, angle, 1.0)[..., None]
+    cos, sin = np.cos(angle)[..., None, None], np.sin(angle)[..., None, None]
+    return np.asarray(
+        cos * np.eye(3) + sin * skew(axis) + (1.0 - cos) * (axis[..., :, None] * axis[..., None, :]),
+        dtype=np.float64,
+    )
 
 
 def rotation_angle_deg(rotation: FloatArray) -> float:

@@ -437,11 +437,11 @@ def run() -> str:
         "",
         f"Messages per receiver: {', '.join(map(str, received))} of {expected:.0f} offered by the simulator "
         f"({RATE_HZ} Hz x {len(NAMES)} names x {DURATION_S:.0f} s, receivers start together; "
-        f"{min(received) / expected:.1%} minimum). Frames are lost at the simulator, not in the publisher: "
-        f"its BX round trip from the driver is {polling['rt_median_ms']:.2f} ms median / "
-        f"{polling['rt_p99_ms']:.2f} ms p99 against a {1000 / RATE_HZ:.1f} ms frame period on this machine, and "
-        f"the driver saw {polling['frames_seen']:.1%} of the simulator's frame numbers "
-        f"({polling['polls_per_frame']:.2f} polls per frame seen).",
+        f"{min(received) / expected:.1%} minimum). In a separate run of the driver alone, the simulator's BX "
+        f"round trip was {polling['rt_median_ms']:.2f} ms median / {polling['rt_p99_ms']:.2f} ms p99 against a "
+        f"{1000 / RATE_HZ:.1f} ms frame period, and the driver saw {polling['frames_seen']:.1%} of the "
+        f"simulator's frame numbers ({polling['polls_per_frame']:.2f} polls per frame seen); frames go missing "
+        "when the simulator (pure Python, on the same two cores) answers slower than a frame period.",
         "",
         f"Fan-out: TRANSFORM messages delivered per second (sum over receivers) for {FANOUT_DURATION_S:.0f} s; "
         "ours = `TrackerServer.publish` on one asyncio thread (repository look-ups and chains, encode once "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -98,6 +99,11 @@ class ScriptedNdiPeer:
 
     def fileno(self) -> int:
         return self._pipe_r
+
+    def __del__(self) -> None:
+        for fd in (self._pipe_r, self._pipe_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     def discard_input(self) -> None:
         while self.read(65536, 0.0):

@@ -99,3 +99,43 @@ def test_sim_url_spawns_and_stops_the_simulator(igtl_peers: Path) -> None:
             )
     finally:
         stop_process(proc)
+
+
+def test_plus_xml_config_streams_its_transform_names(igtl_peers: Path) -> None:
+    from conftest import SimProcess, TrackerServerProcess
+
+    sim = SimProcess(rate_hz=20)
+    try:
+        server = TrackerServerProcess(sim.url, config=SIM_CONFIG.parent / "plus-vicra.xml")
+        try:
+            deadline = time.monotonic() + 15
+            names: set[str] = set()
+            while time.monotonic() < deadline and len(names) < 4:
+                result = subprocess.run(
+                    [
+                        str(igtl_peers / "igtl_recv_count"),
+                        "127.0.0.1",
+                        str(server.port),
+                        "0",
+                        "--duration-s",
+                        "0.5",
+                    ],
+                    capture_output=True,
+                    text=True,
+                    timeout=10,
+                )
+                names |= {
+                    line.split('device="')[1].split('"')[0]
+                    for line in result.stdout.splitlines()
+                    if "type=TRANSFORM" in line
+                }
+            assert names == {
+                "StylusToTracker",
+                "ReferenceToTracker",
+                "StylusToReference",
+                "StylusTipToReference",
+            }
+        finally:
+            server.close()
+    finally:
+        sim.close()

@@ -1,9 +1,13 @@
 """The NDI Combined API session: reset, initialise, load tools, track, recover (ndi-capi.md §5.6).
 
-:class:`NdiSession` owns one :class:`~tracker_server.transport.Transport` and runs the blocking I/O in its
-own thread. Each new tracker frame is handed to ``on_frame`` (called from that thread) as a
-:class:`TrackerFrame`. Cable pulls, stalls, garbage, bad CRCs and device resets are recovered by
-reconnecting with capped exponential back-off.
+:class:`NdiSession` owns one :class:`~tracker_server.transport.Transport`. Two ways to run it:
+
+* :meth:`NdiSession.run_async` (what tracker-server uses): set-up and shutdown on a worker thread, the
+  tracking polls on the event loop, ``on_frame`` called on the loop inside the port's read callback;
+* :meth:`NdiSession.start`: everything on a dedicated thread, ``on_frame`` called from that thread.
+
+Each new tracker frame is handed to ``on_frame`` once as a :class:`TrackerFrame`. Cable pulls, stalls,
+garbage, bad CRCs and device resets are recovered by reconnecting with capped exponential back-off.
 """
 
 from __future__ import annotations

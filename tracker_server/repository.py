@@ -203,6 +203,8 @@ class TransformRepository:
         plan = self._plan(name)
         if plan is None:
             return Pose.invalid(ToolStatus.PATH_NOT_FOUND)
+        if len(plan) == 1 and not plan[0][1]:
+            return self._edges[plan[0][0]]  # stored as asked: the value itself
         matrix: np.ndarray | None = None
         worst: ToolStatus | None = None  # the highest non-OK status of the parts (UNKNOWN counts as invalid)
         frame = 0

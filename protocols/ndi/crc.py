@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+CHECK_VALUE = 0xBB3D  # CRC-16/ARC of b"123456789"
+
 
 def _make_table() -> tuple[int, ...]:
     table = []
@@ -16,11 +20,30 @@ def _make_table() -> tuple[int, ...]:
 _TABLE = _make_table()
 
 
-def crc16(data: bytes, crc: int = 0) -> int:
-    """CRC-16/ARC (poly 0x8005 reflected, init 0, no final XOR) of ``data``, continuing from ``crc``."""
+def crc16_pure(data: bytes, crc: int = 0) -> int:
+    """Table-driven reference implementation (always available)."""
     for b in data:
         crc = _TABLE[(crc ^ b) & 0xFF] ^ (crc >> 8)
     return crc
+
+
+def _select_implementation() -> Callable[[bytes, int], int]:
+    try:
+        import crcmod  # C extension; the per-frame BX check is on the tracking hot path
+    except ImportError:  # pragma: no cover - depends on the environment
+        return crc16_pure
+    fast = crcmod.mkCrcFun(0x18005, initCrc=0, rev=True, xorOut=0)
+    if fast(b"123456789") != CHECK_VALUE:  # pragma: no cover - defensive
+        return crc16_pure
+    return lambda data, crc: int(fast(data, crc))
+
+
+_crc16_impl = _select_implementation()
+
+
+def crc16(data: bytes, crc: int = 0) -> int:
+    """CRC-16/ARC (poly 0x8005 reflected, init 0, no final XOR) of ``data``, continuing from ``crc``."""
+    return _crc16_impl(bytes(data), crc)
 
 
 def crc16_hex(data: bytes) -> bytes:

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from protocols.ndi import (
     PORT_TRACKED,
@@ -291,3 +293,10 @@ def test_tool_transform_validates() -> None:
         ToolTransform(1, HandleStatus.MISSING, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0)
     with pytest.raises(ValueError):
         ToolTransform(256, HandleStatus.MISSING)
+
+
+@given(st.binary(max_size=600), st.integers(min_value=0, max_value=0xFFFF))
+def test_fast_crc16_equals_the_reference_table(data: bytes, start: int) -> None:
+    from protocols.ndi.crc import crc16_pure
+
+    assert crc16(data, start) == crc16_pure(data, start)

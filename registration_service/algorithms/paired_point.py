@@ -68,6 +68,19 @@ def register_paired_points(
             "exactly one measured point, in the same order"
         )
     w = _weights(weights, source.shape[0])
+    fle = None if fle_mm is None else as_positive("fle_mm", fle_mm)
+    return paired_points_checked(source, target, w, fle)
+
+
+def paired_points_checked(
+    source: FloatArray,
+    target: FloatArray,
+    w: FloatArray,
+    fle: float | None,
+    *,
+    with_expected_tre: bool = True,
+) -> PairedPointResult:
+    """``register_paired_points`` on arrays already validated as (N, 3) finite points and weights."""
     used = w > 0
     check_spread("measured points", source[used])
     check_spread("planned points", target[used])
@@ -77,13 +90,13 @@ def register_paired_points(
     warnings: list[str] = []
     status = "ok"
     expected_fre = expected_tre_centre = None
-    if fle_mm is not None:
-        fle = as_positive("fle_mm", fle_mm)
+    if fle is not None:
         count = int(used.sum())
         expected_fre = fle * float(np.sqrt(max(1.0 - 2.0 / count, 0.0)))
-        expected_tre_centre = float(
-            fitzpatrick_tre(target[used], target[used].mean(axis=0, keepdims=True), fle)[0]
-        )
+        if with_expected_tre:
+            expected_tre_centre = float(
+                fitzpatrick_tre(target[used], target[used].mean(axis=0, keepdims=True), fle)[0]
+            )
         worst = int(np.argmax(np.where(used, residuals, -1.0)))
         if count == 3:
             warnings.append("only 3 points: the FRE cannot reveal a wrong point; collect a fourth")

@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from ._checks import as_matrix, as_points, as_positive, check_spread
 from .errors import RegistrationInputError
 from .model import PreparedModel, distance_stats
-from .paired_point import register_paired_points
+from .paired_point import paired_points_checked
 from .rigid import apply, homogeneous, rotation_from_vector, skew
 from .tre import tre_from_covariance, weakest_direction
 
@@ -140,7 +140,9 @@ def register_surface(
     if initial is not None:
         start = as_matrix("initial", initial)
     else:
-        paired = register_paired_points(measured, planned, fle_mm=landmark_error)
+        paired = paired_points_checked(
+            measured, planned, np.ones(measured.shape[0]), landmark_error, with_expected_tre=False
+        )
         start = paired.matrix
         warnings.extend(f"landmarks: {text}" for text in paired.warnings)
     initialised = time.perf_counter()

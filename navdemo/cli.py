@@ -22,7 +22,15 @@ from navdemo.compose import COMPOSE_FILE, ComposeError, load_compose
 from navdemo.processes import ServiceStartError
 from navdemo.regctl import RegctlError
 from navdemo.simcontrol import SimControlError
-from navdemo.workflow import SERVICE_ORDER, Demo, DemoFailure, DemoOptions, InputError, format_table
+from navdemo.workflow import (
+    SERVICE_ORDER,
+    Demo,
+    DemoFailure,
+    DemoOptions,
+    DemoResult,
+    InputError,
+    format_table,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -163,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     options.out.mkdir(parents=True, exist_ok=True)
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    result: DemoResult | None = None
     try:
         demo.start_services()
         result = demo.run_workflow()
@@ -216,6 +225,11 @@ def main(argv: list[str] | None = None) -> int:
         previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         demo.stop_services()
+        if result is not None:
+            try:
+                demo.record_ground_truth(result)
+            except (OSError, ValueError) as exc:
+                print(f"navdemo: could not add the ground truth to the report: {exc}", file=sys.stderr)
         signal.signal(signal.SIGINT, previous_int)
         signal.signal(signal.SIGTERM, previous)
         print(

@@ -64,6 +64,8 @@ class DemoResult:
     elapsed_s: float
     succeeded: bool
     problems: list[str] = field(default_factory=list)
+    ground_truth: dict[str, Any] | None = None
+    report_path: Path | None = None
 
 
 def service_commands(
@@ -280,20 +282,26 @@ class Demo:
         tre = planning.error_summary(planning.target_errors(matrix, true_matrix, targets))
         ground_truth = {"matrix": true_matrix.tolist(), "tre_mm": tre, "targets": len(targets)}
         report["ground_truth"] = ground_truth
-        session_dir = self._write_ground_truth(ground_truth)
+        report_path = self._session_report()
         problems: list[str] = []
         if report.get("status") != "ok":
             problems.append(f"report status is {report.get('status')!r}")
         if not tre["rms"] < opts.max_tre_mm:
             problems.append(f"true TRE RMS {tre['rms']:.2f} mm is not under {opts.max_tre_mm:g} mm")
         return DemoResult(
-            report, tre, session_dir, len(targets), time.monotonic() - self._t0, not problems, problems
+            report,
+            tre,
+            report_path.parent if report_path else None,
+            len(targets),
+            time.monotonic() - self._t0,
+            not problems,
+            problems,
+            ground_truth,
+            report_path,
         )
 
-    def _write_ground_truth(self, ground_truth: dict[str, Any]) -> Path | None:
-        """Add the ground_truth block to the session's report JSON (and keep a copy beside it)."""
-        from registration_service.report import write_report
-
+    def _session_report(self) -> Path | None:
+        """The report JSON of the session registration-service wrote under --out (the newest one)."""
         reports = sorted(
             (
                 p
@@ -305,14 +313,22 @@ class Demo:
         if not reports:
             logger.warning("no report JSON found under %s", self.options.out)
             return None
-        path = reports[-1]
+        return reports[-1]
+
+    def record_ground_truth(self, result: DemoResult) -> None:
+        """Add the ground_truth block to the session's report JSON and keep a copy beside it. Runs after
+        the services have stopped: registration-service rewrites its session files when it stops."""
+        from registration_service.report import write_report
+
+        path = result.report_path
+        if path is None or result.ground_truth is None:
+            return
         data = json.loads(path.read_text(encoding="utf-8"))
-        data["ground_truth"] = ground_truth
+        data["ground_truth"] = result.ground_truth
         write_report(path, data)
         (path.parent / "ground_truth.json").write_text(
-            json.dumps(ground_truth, indent=2) + "\n", encoding="utf-8"
+            json.dumps(result.ground_truth, indent=2) + "\n", encoding="utf-8"
         )
-        return path.parent
 
 
 def _parse_report(message: str, reply: dict[str, Any]) -> dict[str, Any]:

@@ -224,7 +224,11 @@ class Workflow:
             mesh = load_mesh(file)
         except (ValueError, OSError) as exc:
             raise CommandFailed(f"model file {file} cannot be used: {exc}") from exc
-        warning = "" if mesh.space_declared else f"; {file.name} declares no coordinate system, read as LPS"
+        warning = (
+            ""
+            if mesh.space_declared
+            else f"; {file.name} declares no coordinate system, read as {mesh.source_space}"
+        )
         return self.set_model(np.asarray(mesh.vertices), np.asarray(mesh.triangles), str(file), warning)
 
     def set_model(self, vertices: np.ndarray, triangles: np.ndarray, source: str, note: str = "") -> Outcome:

@@ -14,6 +14,8 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
+from registration_service.io.mesh import load_mesh
+
 FEMUR = Path(__file__).resolve().parent.parent / "registration_service" / "data" / "ProximalFemur.ply"
 FloatArray = NDArray[np.float64]
 
@@ -24,7 +26,11 @@ TRACKER_NOISE_MM = 0.25  # RMS 3D
 
 def load_ct_model(subdivisions: int = 2) -> tuple[FloatArray, NDArray[np.int64]]:
     """The bundled femur, loop-subdivided (2 → 50,080 faces), as (vertices, triangles)."""
-    mesh = o3d.io.read_triangle_mesh(str(FEMUR))
+    bone = load_mesh(FEMUR)
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.array(bone.vertices, dtype=np.float64)),
+        o3d.utility.Vector3iVector(np.array(bone.triangles, dtype=np.int32)),
+    )
     if subdivisions:
         mesh = mesh.subdivide_loop(number_of_iterations=subdivisions)
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64)

@@ -584,6 +584,8 @@ class Workflow:
         from registration_service.algorithms import RegistrationInputError, register_surface
         from registration_service.report import build_report, format_error_table
 
+        if self._sampling_min_distance is not None:
+            raise CommandFailed("surface sampling running: StopSurfaceSampling before RegisterSurface")
         landmark = self.state.landmark_result
         if landmark is None or landmark.get("status") != "ok":
             raise CommandFailed(
@@ -724,14 +726,14 @@ class Workflow:
         recorder = self._pivot
         if recorder is None:
             raise CommandFailed("pivot calibration is not running: StartPivotCalibration first")
-        self._pivot = None
+        # A refused or failed fit changes nothing: recording goes on, so the user can pivot more and stop again.
         poses = np.array(recorder.poses, dtype=float).reshape(-1, 4, 4)
         try:
             result = await asyncio.to_thread(pivot_calibration, poses)
         except RegistrationInputError as exc:
             raise CommandFailed(
                 f"pivot calibration refused ({len(poses)} poses of {recorder.frames_seen} frames): {exc}; "
-                "the previous tip calibration is kept"
+                "the previous tip calibration is kept and recording continues"
             ) from exc
         rmse = float(result.rmse_mm)
         metadata = {
@@ -743,9 +745,10 @@ class Workflow:
         if result.status != "ok":
             raise CommandFailed(
                 f"pivot calibration failed (RMSE {rmse:.2f} mm, {len(poses)} poses): {'; '.join(result.warnings)}; "
-                "the previous tip calibration is kept",
+                "the previous tip calibration is kept and recording continues",
                 metadata,
             )
+        self._pivot = None
         self._commit(
             {
                 "type": "tip_calibration_set",

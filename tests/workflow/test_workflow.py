@@ -296,6 +296,8 @@ async def test_continuous_surface_sampling_keeps_spacing(workflow: Workflow, sty
     assert start.ok, start.message
     stylus.velocity = np.array([200.0, 0.0, 0.0])
     await asyncio.sleep(0.5)  # about 100 mm of stroke
+    refused = await run(workflow, "RegisterSurface")
+    assert not refused.ok and "StopSurfaceSampling" in refused.message
     stop = await run(workflow, "StopSurfaceSampling")
     assert stop.ok
     points = np.array([p.position for p in workflow.state.surface])
@@ -327,6 +329,12 @@ async def test_pivot_calibration_recovers_tip(workflow: Workflow, stylus: Stylus
     assert not reply.ok and "kept" in reply.message
     np.testing.assert_array_equal(workflow.state.tip_calibration, calibrated)
     assert snapshot(workflow) == before
+    # the refused stop changed nothing: recording goes on, so pivoting more and stopping again works
+    assert not (await run(workflow, "StartPivotCalibration")).ok
+    stylus.pivot_about = np.array([5.0, -3.0, 20.0])
+    await stylus.wait_frames(60)
+    assert (await run(workflow, "StopPivotCalibration")).ok
+    calibrated = workflow.state.tip_calibration.copy()
 
     assert (await run(workflow, "Reset")).ok  # the same stylus: its calibration carries over
     assert workflow.state.tip_calibration_source == "pivot"

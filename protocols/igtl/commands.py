@@ -153,7 +153,11 @@ def build_reply(request: CommandRequest, result: CommandResult, header_version: 
     if request.legacy:
         if not result.ok and not message_text:
             message_text = result.error
-        text = f'<CommandReply Status="{status}" Message="{_escape_attribute(message_text)}" />'
+        # PLUS's legacy reply has no Name; the contract adds it (a superset PlusRemote-style parsers accept).
+        name_attribute = f'Name="{_escape_attribute(request.name)}" ' if request.name else ""
+        text = (
+            f'<CommandReply {name_attribute}Status="{status}" Message="{_escape_attribute(message_text)}" />'
+        )
         body = StringBody(text, best_text_encoding(text))
         return Message("STRING", f"ACK_{request.command_id}", body, header_version=header_version)
     error_attribute = "" if result.ok else f' Error="{_escape_attribute(result.error)}"'

@@ -117,12 +117,19 @@ def test_v2_command() -> None:
 
 
 def test_v1_string_ack() -> None:
+    plus_reply = Message(
+        "STRING", "ACK_1", StringBody('<CommandReply Status="SUCCESS" Message="TrackerStream" />')
+    )
+    assert _body_size_and_crc(encode_message(plus_reply)) == (61, "d934c0ac5f699513")
+
+
+def test_legacy_reply_is_plus_reply_with_the_contract_name() -> None:
     request = CommandRequest("RequestChannelIds", {}, "", 1, True, "CMD_1")
     reply = build_reply(request, CommandResult(True, "TrackerStream"))
-    data = encode_message(reply)
     assert reply.device_name == "ACK_1"
-    assert reply.body == StringBody('<CommandReply Status="SUCCESS" Message="TrackerStream" />')
-    assert _body_size_and_crc(data) == (61, "d934c0ac5f699513")
+    assert reply.body == StringBody(
+        '<CommandReply Name="RequestChannelIds" Status="SUCCESS" Message="TrackerStream" />'
+    )
 
 
 def test_v2_rts_command() -> None:

@@ -179,7 +179,7 @@ async def test_legacy_command_reply(server_factory, connect_peer) -> None:  # ty
     assert isinstance(reply.body, StringBody)
     assert (
         reply.body.text
-        == "<CommandReply Status=\"SUCCESS\" Message=\"GetStatus {'Name': 'GetStatus', 'X': 'a&quot;b'}\" />"
+        == "<CommandReply Name=\"GetStatus\" Status=\"SUCCESS\" Message=\"GetStatus {'Name': 'GetStatus', 'X': 'a&quot;b'}\" />"
     )
     await peer.close()
 

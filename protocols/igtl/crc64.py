@@ -6,6 +6,7 @@ Check value: ``crc64(b"123456789") == 0x6C40DF5F0B497347``.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 POLYNOMIAL = 0x42F0E1EBA9EA3693
@@ -37,8 +38,10 @@ def crc64_pure(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
 
 def _select_implementation() -> Callable[[bytes], int]:
     try:
-        import crcmod  # C extension shipped with crcmod; about 300x faster than the table loop
+        import crcmod
+        import crcmod._crcfunext  # noqa: F401  # the C extension; without it crcmod is pure Python too
     except ImportError:  # pragma: no cover - depends on the environment
+        logging.getLogger(__name__).warning("crcmod's C extension is missing: CRC in pure Python (slow)")
         return crc64_pure
     fast: Callable[[bytes], int] = crcmod.mkCrcFun(1 << 64 | POLYNOMIAL, initCrc=0, rev=False, xorOut=0)
     if fast(b"123456789") != CHECK_VALUE:  # pragma: no cover - defensive

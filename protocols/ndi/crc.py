@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 CHECK_VALUE = 0xBB3D  # CRC-16/ARC of b"123456789"
@@ -29,8 +30,10 @@ def crc16_pure(data: bytes, crc: int = 0) -> int:
 
 def _select_implementation() -> Callable[[bytes, int], int]:
     try:
-        import crcmod  # C extension; the per-frame BX check is on the tracking hot path
+        import crcmod
+        import crcmod._crcfunext  # noqa: F401  # the C extension; without it crcmod is pure Python too
     except ImportError:  # pragma: no cover - depends on the environment
+        logging.getLogger(__name__).warning("crcmod's C extension is missing: CRC in pure Python (slow)")
         return crc16_pure
     fast = crcmod.mkCrcFun(0x18005, initCrc=0, rev=True, xorOut=0)
     if fast(b"123456789") != CHECK_VALUE:  # pragma: no cover - defensive

@@ -41,6 +41,13 @@ def write_session_outputs(folder: Path, state: SessionState, report: dict[str, A
     if matrix is not None:
         write_itk_transform(folder / TRANSFORM_NAME, matrix)
         written.append(folder / TRANSFORM_NAME)
+    # A file the current state no longer supports (withdrawn registration, cleared points) must not linger.
+    stale = [] if matrix is not None else [TRANSFORM_NAME]
+    stale += [] if state.landmarks else [LANDMARKS_NAME]
+    stale += [] if state.surface else [SURFACE_NAME]
+    stale += [] if report.get("landmark_registration") or report.get("surface_registration") else [PLOT_NAME]
+    for name in stale:
+        (folder / name).unlink(missing_ok=True)
     planned = state.planned
     if state.landmarks:
         indices = sorted(state.landmarks)

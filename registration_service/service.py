@@ -216,6 +216,18 @@ class RegistrationService:
             if expected is not None:
                 metadata["ExpectedTRE"] = f"{float(expected):.4f}"
             messages.append(Message("TRANSFORM", TRANSFORM_DEVICE, TransformBody(matrix), now, metadata, 2))
+        elif state.registration_invalidated:
+            # Withdrawn by a new model or plan: identity with an invalid status, as PlusServer sends an
+            # invalid transform, so no client keeps showing an alignment the report no longer stands behind.
+            withdrawn = {
+                "TransformStatus": "INVALID",
+                "TransformValid": "0",
+                "RegistrationStatus": "invalidated",
+                "Session": state.session_id,
+            }
+            messages.append(
+                Message("TRANSFORM", TRANSFORM_DEVICE, TransformBody(np.eye(4)), now, withdrawn, 2)
+            )
         planned = state.planned
         outliers = set(state.surface_result.get("outlier_indices", [])) if state.surface_result else set()
         landmark_points = tuple(

@@ -74,6 +74,7 @@ class SessionState:
     input_warnings: list[str] = field(default_factory=list)
     failed_attempts: list[dict[str, Any]] = field(default_factory=list)
     points_changed_since_registration: bool = False
+    registration_invalidated: bool = False  # a registration existed and was withdrawn by a new model or plan
     closed: bool = False
     records: int = 0
 
@@ -139,12 +140,19 @@ class SessionState:
         self.plan_check = None
 
     def _apply_planned_set(self, record: dict[str, Any], folder: Path) -> None:
+        old = self.planned
         self.planned = PlannedLandmarks(
             tuple(str(label) for label in record["labels"]),
             np.asarray(record["positions"], dtype=float).reshape(-1, 3),
             str(record["source"]),
         )
-        self.landmarks = {i: p for i, p in self.landmarks.items() if i <= len(self.planned.labels)}
+        # A collected landmark stays paired only with the same planned point (label and position):
+        # Slicer re-sends the whole list after every edit, and a reordered plan must not re-pair points.
+        self.landmarks = {
+            i: p
+            for i, p in self.landmarks.items()
+            if old is not None and _same_planned_point(old, self.planned, i)
+        }
         self._invalidate_results()
         self.plan_check = None
 
@@ -181,11 +189,13 @@ class SessionState:
         if record["result"].get("status") == "ok":
             self.surface_result = None
             self.points_changed_since_registration = False
+            self.registration_invalidated = False
 
     def _apply_surface_registration(self, record: dict[str, Any], folder: Path) -> None:
         self.surface_result = dict(record["result"])
         if record["result"].get("status") == "ok":
             self.points_changed_since_registration = False
+            self.registration_invalidated = False
 
     def _apply_registration_failed(self, record: dict[str, Any], folder: Path) -> None:
         """A result that failed its quality gates: reported, never made current."""
@@ -201,8 +211,18 @@ class SessionState:
         self.closed = True
 
     def _invalidate_results(self) -> None:
+        if self.reference_to_ras is not None:
+            self.registration_invalidated = True
         self.landmark_result = None
         self.surface_result = None
+
+
+def _same_planned_point(old: PlannedLandmarks, new: PlannedLandmarks, index: int) -> bool:
+    """Whether 1-based ``index`` names the same planned landmark in both plans (float32 wire tolerance)."""
+    if index > len(old.labels) or index > len(new.labels):
+        return False
+    same_label = old.labels[index - 1] == new.labels[index - 1]
+    return same_label and bool(np.allclose(old.positions[index - 1], new.positions[index - 1], atol=1e-3))
 
 
 def _point(record: dict[str, Any]) -> CollectedPoint:

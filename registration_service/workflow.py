@@ -264,6 +264,7 @@ class Workflow:
             }
         )
         self._prepared = (id(self.state.model), prepared)
+        self._write_outputs()
         self._outputs_changed()
         return Outcome(
             f"model {source}: {len(v)} vertices, {len(t)} triangles{note}",
@@ -323,10 +324,12 @@ class Workflow:
                 f"{len(p)} planned landmarks from {source} unchanged",
                 {"PlannedLandmarks": str(len(p)), "Unchanged": "1"},
             )
-        dropped = [i for i in self.state.landmarks if i > len(p)]
+        before = set(self.state.landmarks)
         self._commit({"type": "planned_set", "source": source, "labels": names, "positions": _matrix_list(p)})
+        self._write_outputs()
         self._outputs_changed()
-        note = f"; collected landmarks {dropped} dropped (no longer planned)" if dropped else ""
+        dropped = sorted(before - set(self.state.landmarks))
+        note = f"; collected landmarks {dropped} dropped (their planned point changed)" if dropped else ""
         return Outcome(
             f"{len(p)} planned landmarks from {source}: {', '.join(names)}{note}",
             {"PlannedLandmarks": str(len(p))},
@@ -503,6 +506,7 @@ class Workflow:
         elif not 1 <= index <= len(self.state.surface):
             raise CommandFailed(f"surface point {index} does not exist (have {len(self.state.surface)})")
         self._commit({"type": "point_deleted", "group": group, "index": index})
+        self._write_outputs()
         self._outputs_changed()
         return Outcome(
             f"{group} point {index} deleted",
@@ -513,6 +517,7 @@ class Workflow:
         if group not in (*GROUPS, "All"):
             raise CommandFailed(f"Group must be one of {', '.join(GROUPS)}, All; got '{group}'")
         self._commit({"type": "points_cleared", "group": group})
+        self._write_outputs()
         self._outputs_changed()
         return Outcome(
             f"{group} points cleared",

@@ -408,3 +408,33 @@ async def test_status_answers_while_a_collection_waits(
     status = await asyncio.wait_for(run(workflow, "GetStatus"), 0.2)
     assert status.ok and not collecting.done()
     assert not (await collecting).ok
+
+
+async def test_a_changed_plan_withdraws_the_registration_and_unpairs_moved_landmarks(
+    workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    from types import SimpleNamespace
+
+    from registration_service.service import RegistrationService
+
+    planned = spread_points(femur_vertices, 4)
+    assert (await run(workflow, "SetPlannedLandmarks", File=write_plan(tmp_path / "a.csv", planned))).ok
+    await collect_all(workflow, stylus, planned, np.empty((0, 3)))
+    assert (await run(workflow, "RegisterLandmarks")).ok
+    assert workflow.session is not None
+    transform_file = workflow.session.folder / "ReferenceToRas.h5"
+    assert transform_file.is_file()
+
+    swapped = planned[[1, 0, 2, 3]]  # L1 and L2 now sit at each other's places
+    lines = ["label,x,y,z"] + [f"L{i + 1},{p[0]},{p[1]},{p[2]}" for i, p in enumerate(swapped)]
+    (tmp_path / "b.csv").write_text("\n".join(lines) + "\n")
+    assert (await run(workflow, "SetPlannedLandmarks", File=tmp_path / "b.csv")).ok
+
+    assert sorted(workflow.state.landmarks) == [3, 4]  # only the unchanged planned points keep their pairs
+    assert workflow.state.reference_to_ras is None
+    assert not transform_file.exists()
+    messages = RegistrationService.output_messages(SimpleNamespace(workflow=workflow))  # type: ignore[arg-type]
+    withdrawn = [m for m in messages if m.type == "TRANSFORM" and m.device_name == "ReferenceToRas"]
+    assert len(withdrawn) == 1
+    assert withdrawn[0].metadata["TransformValid"] == "0"
+    np.testing.assert_array_equal(withdrawn[0].body.matrix, np.eye(4))  # type: ignore[attr-defined]

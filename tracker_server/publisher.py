@@ -88,6 +88,8 @@ class TransformPublisher:
         """Wire bytes per selected transform: (stream key, header v1 bytes, header v2 bytes).
 
         A version not asked for is returned as ``b""``. v2 carries ``TransformStatus``/``TransformValid``.
+        An invalid pose (``send_invalid``) goes to v2 clients only: at v1 an identity matrix without its status
+        would look like a valid pose.
         """
         out = []
         for name, pose in selected:
@@ -96,7 +98,7 @@ class TransformPublisher:
             out.append(
                 (
                     ("TRANSFORM", name),
-                    encoder.v1(content, timestamp) if v1 else b"",
+                    encoder.v1(content, timestamp) if v1 and pose.valid else b"",
                     encoder.v2(content, timestamp, pose.status.name, pose.valid) if v2 else b"",
                 )
             )

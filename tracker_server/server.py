@@ -117,7 +117,9 @@ class TrackerServer:
         bundle_v1 = b"".join(v1 for _, v1, _ in encoded)
         bundle_v2 = b"".join(v2 for _, _, v2 in encoded)
         for client in clients:
-            client.send_stream_bytes(FRAME_STREAM, bundle_v2 if client.header_version == 2 else bundle_v1)
+            bundle = bundle_v2 if client.header_version == 2 else bundle_v1
+            if bundle:
+                client.send_stream_bytes(FRAME_STREAM, bundle)
         self.messages_sent += len(encoded) * len(clients)
 
     # --------------------------------------------------------------- commands

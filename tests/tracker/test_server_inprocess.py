@@ -115,17 +115,24 @@ async def test_send_invalid_sends_identity_with_status(rom_dir: Path) -> None:
     server = TrackerServer(config, transport=peer)
     await server.start()
     got = Collector()
+    got_v1 = Collector()
     client = IgtlClient("127.0.0.1", server.port, on_message=got, send_v2_hello=True)
+    client_v1 = IgtlClient("127.0.0.1", server.port, on_message=got_v1, send_v2_hello=False)
     try:
         await client.start()
+        await client_v1.start()
         await _wait_for(
             lambda: len([m for m in got.transforms("StylusToReference") if m.header_version == 2]) >= 2
         )
         invalid = [m for m in got.transforms("StylusToReference") if m.header_version == 2][-1]
         assert invalid.metadata == {"TransformStatus": "OUT_OF_VIEW", "TransformValid": "0"}
         np.testing.assert_array_equal(invalid.body.matrix, np.eye(4))
+        # a v1 client cannot see a status, so it never gets the identity of an invalid pose
+        await _wait_for(lambda: len(got_v1.transforms("StylusToTracker")) > 5)  # valid: the stylus is seen
+        assert got_v1.transforms("StylusToReference") == []  # invalid: the reference is hidden
     finally:
         await client.close()
+        await client_v1.close()
         await server.close()
 
 

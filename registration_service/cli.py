@@ -15,6 +15,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from registration_service.config import ConfigError, ServiceConfig, load_config, parse_endpoint
+from registration_service.session import SessionDirInUse, lock_session_dir
 
 logger = logging.getLogger(__name__)
 
@@ -122,9 +123,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"registration-service: {exc}", file=sys.stderr)
         return 2
     try:
-        config.session_dir.mkdir(parents=True, exist_ok=True)
+        lock_session_dir(config.session_dir)  # held until the process exits
     except OSError as exc:
         print(f"registration-service: session dir {config.session_dir}: {exc.strerror}", file=sys.stderr)
+        return 2
+    except SessionDirInUse as exc:
+        print(f"registration-service: {exc}", file=sys.stderr)
         return 2
     try:
         return asyncio.run(_serve(config))

@@ -280,6 +280,24 @@ class Session:
         self.journal.close()
 
 
+class SessionDirInUse(RuntimeError):
+    """Another process holds the session folder: two services must never append to one journal."""
+
+
+def lock_session_dir(root: Path) -> int:
+    """Take the session folder's exclusive lock for this process's lifetime; returns the lock's fd."""
+    import fcntl
+
+    root.mkdir(parents=True, exist_ok=True)
+    fd = os.open(root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise SessionDirInUse(f"session dir {root} is in use by another registration-service") from None
+    return fd
+
+
 class SessionStore:
     """The folder of sessions: ``<root>/<session-id>/journal.jsonl``."""
 

@@ -87,3 +87,24 @@ def test_regctl_without_a_server_exits_3(venv_bin: Path) -> None:
     assert done.returncode == 3
     assert "cannot connect" in done.stderr
     assert '"NO_REPLY"' in done.stdout
+
+
+def test_a_second_service_on_the_same_session_dir_exits_2(venv_bin: Path, tmp_path: Path) -> None:
+    config = tmp_path / "no-model.yaml"
+    config.write_text("model: null\n")
+    args = ["--config", str(config), "--port", "0", "--session-dir", str(tmp_path / "sessions")]
+    first = subprocess.Popen(
+        [str(venv_bin / "registration-service"), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert first.stdout is not None
+        assert "listening" in first.stdout.readline()  # the first holds the folder
+        second = run(venv_bin / "registration-service", *args)
+        assert second.returncode == 2 and "in use by another registration-service" in second.stderr
+        assert first.poll() is None
+    finally:
+        first.terminate()
+        first.wait(10)

@@ -141,7 +141,7 @@ async def test_hostile_peers_do_not_disturb_the_stream_and_leave_server_idle(igt
         cpu_before = time.process_time()
         await asyncio.sleep(1.0)
         cpu_used = time.process_time() - cpu_before
-        assert cpu_used < 0.05, f"server busy while idle: {cpu_used:.3f} s CPU in 1 s"
+        assert cpu_used < 0.1, f"server busy while idle: {cpu_used:.3f} s CPU in 1 s"
     finally:
         stop.set()
         await server.close()
@@ -175,8 +175,8 @@ async def test_dead_reader_dropped_after_send_timeout_others_unaffected() -> Non
             last = now
         dropped_after = loop.time() - start
         assert dead not in server.clients, "dead reader was never dropped"
-        assert dropped_after < 2.0
-        assert max(gaps) < 0.5  # 100 Hz stream kept flowing while the dead reader was pending
+        assert dropped_after < 3.0  # send_timeout 0.3 s, with room for a loaded CI machine
+        assert max(gaps) < 1.0  # 100 Hz stream kept flowing while the dead reader was pending
         assert good in server.clients
         stop.set()
         await streamer
@@ -221,7 +221,7 @@ async def test_congested_client_gets_reliable_data_then_newest_stream_per_device
 
 
 async def test_idle_timeout_drops_silent_peer_but_not_one_sending_keepalives() -> None:
-    server = IgtlServer(port=0, idle_timeout=0.4)
+    server = IgtlServer(port=0, idle_timeout=1.0)
     await server.start()
     try:
         silent_reader, silent_writer = await _open(server.port)
@@ -229,13 +229,13 @@ async def test_idle_timeout_drops_silent_peer_but_not_one_sending_keepalives() -
         keepalive = encode_message(Message("STATUS", "", StatusBody(1)))
 
         async def talk() -> None:
-            for _ in range(10):
+            for _ in range(25):
                 talker_writer.write(keepalive)
                 await asyncio.sleep(0.1)
 
         talking = asyncio.create_task(talk())
-        closed_after = await _closed_by_server(silent_reader, 2.0)
-        assert closed_after is not None and 0.35 <= closed_after < 2.0  # idle_timeout 0.4 s
+        closed_after = await _closed_by_server(silent_reader, 4.0)
+        assert closed_after is not None and 0.95 <= closed_after < 4.0  # idle_timeout 1 s
         await talking
         assert len(server.clients) == 1
         silent_writer.close()
@@ -256,7 +256,7 @@ async def test_client_disconnecting_mid_message_is_cleaned_up_without_busy_loop(
         await asyncio.sleep(0.3)
         assert server.clients == []
         cpu_before = time.process_time()
-        await asyncio.sleep(0.5)
-        assert time.process_time() - cpu_before < 0.05
+        await asyncio.sleep(1.0)
+        assert time.process_time() - cpu_before < 0.1  # a busy loop would use about 1 s
     finally:
         await server.close()

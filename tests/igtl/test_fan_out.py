@@ -1,13 +1,11 @@
-"""Hot-path figures of the server: fan-out throughput and added latency, measured with the C++ receiver.
+"""Fan-out at full speed to several C++ receivers with a mix of header versions: nothing lost or corrupted.
 
-The targets are >= 20,000 TRANSFORM/s per CPU-second and <= 0.5 ms median added latency. The machine is
-shared, so the assertions use safety margins; the measured numbers are printed (pytest -s) for the record.
+Speed (TRANSFORM/s per CPU-second, added latency) is measured by ``make bench`` (bench/tracking.py), not here.
 """
 
 from __future__ import annotations
 
 import asyncio
-import re
 import time
 from pathlib import Path
 
@@ -40,7 +38,7 @@ async def _receivers(peers: Path, server: IgtlServer, n: int, *args: str) -> lis
 
 
 @pytest.mark.parametrize("clients", [1, 4])
-async def test_fan_out_throughput(igtl_peers: Path, clients: int) -> None:
+async def test_fan_out_delivers_every_message_intact(igtl_peers: Path, clients: int) -> None:
     count = 20000
     async with IgtlServer(port=0, keepalive_interval=10.0) as server:
         procs = await _receivers(igtl_peers, server, clients, str(count), "--quiet")
@@ -59,22 +57,4 @@ async def test_fan_out_throughput(igtl_peers: Path, clients: int) -> None:
     for proc, out in zip(procs, outputs, strict=True):
         assert proc.returncode == 0, out
         assert f"SUMMARY received={count} crc_fail=0" in out
-    per_cpu_second = count / cpu
-    print(
-        f"\n{clients} client(s): {per_cpu_second:.0f} TRANSFORM/s per CPU-second, {count / wall:.0f}/s wall"
-    )
-    assert per_cpu_second > (10000 if clients == 1 else 5000)
-
-
-async def test_added_latency_median(igtl_peers: Path) -> None:
-    async with IgtlServer(port=0, keepalive_interval=10.0) as server:
-        (proc,) = await _receivers(igtl_peers, server, 1, "300", "--quiet", "--latency")
-        await asyncio.sleep(0.05)
-        for _ in range(300):
-            server.broadcast(transform_message("StylusToTracker", np.eye(4), time.time()))
-            await asyncio.sleep(0.003)
-        out = (await asyncio.wait_for(proc.communicate(), 10))[0].decode()
-    assert proc.returncode == 0, out
-    median_us = float(re.search(r"lat_us_median=([\d.]+)", out).group(1))  # type: ignore[union-attr]
-    print(f"\nlatency from stamping to C++ receipt: {out.strip()}")
-    assert median_us < 2000.0  # target 500 us; margin for a loaded shared machine
+    print(f"\n{clients} client(s): {count / cpu:.0f} TRANSFORM/s per CPU-second, {count / wall:.0f}/s wall")

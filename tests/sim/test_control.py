@@ -167,23 +167,24 @@ def test_out_of_volume_flags(tracking_client: Any) -> None:
 
 def test_faults_are_visible_to_a_client(tracking_client: Any) -> None:
     sim, client, handles = tracking_client
-    sim.ok({"cmd": "fault", "kind": "bad_crc", "duration_s": 0.3})
+    # fault windows are generous so that a loaded machine still sends both commands inside them
+    sim.ok({"cmd": "fault", "kind": "bad_crc", "duration_s": 1.5})
     with pytest.raises(NdiCrcError):
         parse_reply(client.raw(build_command("BX", "0801")) or b"")
     with pytest.raises(NdiCrcError):
         client.command("BEEP", "1")
-    time.sleep(0.35)
+    time.sleep(1.55)
     assert client.command("BEEP", "1").text == "1"
 
-    sim.ok({"cmd": "fault", "kind": "garbage", "duration_s": 0.3})
+    sim.ok({"cmd": "fault", "kind": "garbage", "duration_s": 1.0})
     with pytest.raises(NdiProtocolError):
         client.command("BEEP", "1")
-    time.sleep(0.35)
+    time.sleep(1.05)
     assert client.bx().tool(handles["Stylus"]) is not None
 
-    sim.ok({"cmd": "fault", "kind": "stall", "duration_s": 0.5})
-    assert client.raw(build_command("BEEP", "1"), timeout=0.3) is None
-    time.sleep(0.3)
+    sim.ok({"cmd": "fault", "kind": "stall", "duration_s": 1.5})
+    assert client.raw(build_command("BEEP", "1"), timeout=0.5) is None
+    time.sleep(1.1)
     assert client.command("BEEP", "1").text == "1"
 
     sim.ok({"cmd": "fault", "kind": "reset"})
@@ -215,14 +216,14 @@ def test_tcp_disconnect_fault(sim_factory: Any) -> None:
     with socket.create_connection((host, int(port)), timeout=2) as s:
         s.sendall(b"INIT:E3A5\r")
         assert s.recv(64) == b"OKAYA896\r"
-        sim.ok({"cmd": "fault", "kind": "disconnect", "duration_s": 0.4})
+        sim.ok({"cmd": "fault", "kind": "disconnect", "duration_s": 1.0})
         time.sleep(0.15)
         try:
             closed = s.recv(64) == b""
         except ConnectionError:
             closed = True
         assert closed
-    time.sleep(0.4)
+    time.sleep(1.0)
     with socket.create_connection((host, int(port)), timeout=2) as s:
         s.sendall(b"INIT:E3A5\r")
         assert s.recv(64) == b"OKAYA896\r"

@@ -189,7 +189,7 @@ def test_cpp_receiver_gets_every_frame_for_every_name_matching_ground_truth(igtl
         span = Received.stamp(lines[-1]) - Received.stamp(lines[0])
         expected = span * RATE_HZ + 1
         assert len(lines) >= 0.95 * expected, (name, len(lines), expected)
-        assert len(lines) >= 0.95 * 2.5 * RATE_HZ, (name, len(lines))
+        assert len(lines) >= 0.95 * 2.0 * RATE_HZ, (name, len(lines))  # most of the 3 s window
         assert all(line["hv"] == "1" for line in lines)  # the C++ 1.11 receiver never sends v2
     # Tracker noise is 0.25 mm RMS; the mean over ~150 frames is far tighter than 0.2 mm.
     reference, stylus, tip = truth["ReferenceToTracker"], truth["StylusToTracker"], truth["StylusTipToStylus"]

@@ -11,16 +11,18 @@ device:
   rate_hz: 20
   reply_timeout_s: 1.0
 tool_reference_frame: Tracker
+# The tool definition files of YOUR tools, from NDI (or the tool maker): copy them into configs/roms/ndi/.
+# (configs/roms/*.rom describe the simulator's tools; a real camera would not recognise them.)
 tools:
-  - {id: Stylus, rom_file: roms/stylus.rom}
-  - {id: Reference, rom_file: roms/reference.rom}
-coordinate_definitions:
-  # Replace with your stylus's pivot calibration (registration-service StartPivotCalibration).
-  - from: StylusTip
-    to: Stylus
-    matrix: [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -160], [0, 0, 0, 1]]
+  - {id: Stylus, rom_file: roms/ndi/8700340.rom}     # NDI passive 4-marker probe
+  - {id: Reference, rom_file: roms/ndi/8700449.rom}  # NDI passive reference
+# After a pivot calibration (registration-service StartPivotCalibration / StopPivotCalibration prints the
+# matrix), the tip can be published too: add
+#   coordinate_definitions:
+#     - {from: StylusTip, to: Stylus, matrix: [[1, 0, 0, tx], [0, 1, 0, ty], [0, 0, 1, tz], [0, 0, 0, 1]]}
+# and StylusTipToReference to transform_names.
 server:
   host: 127.0.0.1
   listening_port: 18944
   send_valid_transforms_only: true
-  transform_names: [StylusToTracker, ReferenceToTracker, StylusToReference, StylusTipToReference]
+  transform_names: [StylusToTracker, ReferenceToTracker, StylusToReference]

@@ -216,14 +216,28 @@ def test_xml_entity_expansion_is_refused(rom_dir: Path) -> None:
         load_config(path)
 
 
-def test_shipped_configs_load() -> None:
+def test_shipped_configs_load(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[2] / "configs"
     if not (root / "roms" / "stylus.rom").exists():
         pytest.fail("configs/roms/*.rom are missing (shipped by the simulator)")
-    for name in ("sim.yaml", "vicra.yaml", "vega.yaml", "plus-vicra.xml"):
+    for name in ("sim.yaml", "plus-vicra.xml"):
         config = load_config(root / name)
         assert config.tools, name
         assert "StylusToTracker" in config.server.transform_names, name
+    # The hardware configs name the user's own NDI tool files, which are not shipped: they refuse to start,
+    # naming the file, until those are in place — then they load.
+    for name in ("vicra.yaml", "vega.yaml"):
+        with pytest.raises(ConfigError, match=r"roms/ndi/8700340\.rom.*not found"):
+            load_config(root / name)
+        copy = tmp_path / name
+        copy.write_text((root / name).read_text())
+        (tmp_path / "roms" / "ndi").mkdir(parents=True, exist_ok=True)
+        for rom in ("8700340.rom", "8700449.rom"):
+            (tmp_path / "roms" / "ndi" / rom).write_bytes((root / "roms" / "stylus.rom").read_bytes())
+        config = load_config(copy)
+        assert [tool.id for tool in config.tools] == ["Stylus", "Reference"], name
+        assert config.coordinate_definitions == (), name  # no simulator tip on a real cart
+        assert "StylusToReference" in config.server.transform_names, name
 
 
 def test_cli_exits_2_on_bad_config(rom_dir: Path) -> None:

@@ -90,6 +90,9 @@ services:
       - "18944"
     devices:
       - "/dev/ttyUSB0:/dev/ttyUSB0"
+    volumes:
+      # your tools' NDI .rom files (configs/roms/ndi/README.md), read without rebuilding the image
+      - ./configs/roms/ndi:/app/configs/roms/ndi:ro
     group_add:
       - dialout
     ports:

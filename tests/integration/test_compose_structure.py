@@ -100,6 +100,10 @@ def test_hardware_variant(compose: dict[str, Any]) -> None:
     words = as_list(hw["command"])
     assert _value(words, "--config") == "configs/vicra.yaml"
     assert _value(words, "--device").startswith("serial:///dev/ttyUSB0")
+    # the user's NDI tool files, which configs/vicra.yaml names, come from the host
+    mount = "./configs/roms/ndi:/app/configs/roms/ndi:ro"
+    assert mount in hw["volumes"]
+    assert (ROOT / "configs" / "roms" / "ndi").is_dir()
 
 
 def test_health_checks_restart_and_sessions_volume(compose: dict[str, Any]) -> None:

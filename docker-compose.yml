@@ -1,7 +1,7 @@
 # navreg on a navigation cart.
 #
 #   docker compose --profile sim up -d        # simulated Vicra (vicra-sim) + both services
-#   docker compose --profile hardware up -d   # a real Polaris Vicra on /dev/ttyUSB0 + both services
+#   docker compose --profile hardware up -d   # a real Polaris Vicra on /dev/ttyUSB0 + both services (cart configs)
 #
 # Inside the compose network every service binds 0.0.0.0; the OpenIGTLink ports 18944 (tracker-server)
 # and 18945 (registration-service) are published on the host for 3D Slicer.
@@ -103,8 +103,9 @@ services:
           - tracker-server
     healthcheck: *igtl-health-18944
 
-  registration-service:
+  registration-service: &registration
     <<: *navreg
+    profiles: [sim]
     command:
       - registration-service
       - --config
@@ -127,6 +128,24 @@ services:
       timeout: 3s
       retries: 5
       start_period: 15s
+
+  # The same service on a cart: configs/registration-cart.yaml carries no simulator tip, so collection
+  # waits for a pivot calibration (or the stylus's own tip offset in that file).
+  registration-service-hw:
+    <<: *registration
+    profiles: [hardware]
+    command:
+      - registration-service
+      - --config
+      - configs/registration-cart.yaml
+      - --tracker
+      - tracker-server:18944
+      - --host
+      - 0.0.0.0
+      - --port
+      - "18945"
+      - --session-dir
+      - /var/lib/navreg/sessions
 
 volumes:
   sessions:

@@ -1,4 +1,5 @@
-# registration-service configuration (see docs/registration-service.md).
+# registration-service with the simulator (see docs/registration-service.md); on a cart with a real
+# tracker use configs/registration-cart.yaml, which carries no simulator tip.
 # Relative paths are resolved against this file's folder.
 
 tracker:            # the tracker-server to subscribe to (--tracker HOST:PORT overrides)

@@ -9,13 +9,20 @@ from typing import Any
 
 import pytest
 import tomllib
+import yaml
 
 from navdemo.compose import LocalNetwork, load_compose
 from navdemo.workflow import DemoOptions, service_commands
 
 from .conftest import ROOT, LocalCompose, as_list
 
-ALL_SERVICES = ("vicra-sim", "tracker-server", "tracker-server-hw", "registration-service")
+ALL_SERVICES = (
+    "vicra-sim",
+    "tracker-server",
+    "tracker-server-hw",
+    "registration-service",
+    "registration-service-hw",
+)
 SESSIONS_MOUNT = "/var/lib/navreg/sessions"
 
 
@@ -39,7 +46,8 @@ def test_services_and_profiles(compose: dict[str, Any]) -> None:
     assert services["vicra-sim"]["profiles"] == ["sim"]
     assert services["tracker-server"]["profiles"] == ["sim"]
     assert services["tracker-server-hw"]["profiles"] == ["hardware"]
-    assert "profiles" not in services["registration-service"], "registration-service runs in every profile"
+    assert services["registration-service"]["profiles"] == ["sim"]
+    assert services["registration-service-hw"]["profiles"] == ["hardware"]
     # registration-service reaches either tracker variant under the same name
     aliases = services["tracker-server-hw"]["networks"]["default"]["aliases"]
     assert "tracker-server" in aliases
@@ -49,15 +57,16 @@ def test_published_ports(compose: dict[str, Any]) -> None:
     services = compose["services"]
     assert "18944:18944" in services["tracker-server"]["ports"]
     assert "18944:18944" in services["tracker-server-hw"]["ports"]
-    assert "18945:18945" in services["registration-service"]["ports"]
+    for name in ("registration-service", "registration-service-hw"):
+        assert "18945:18945" in services[name]["ports"]
+        assert _value(as_list(services[name]["command"]), "--port") == "18945"
     for name in ("tracker-server", "tracker-server-hw"):
         assert _value(as_list(services[name]["command"]), "--port") == "18944"
-    assert _value(as_list(services["registration-service"]["command"]), "--port") == "18945"
 
 
 def test_services_bind_all_interfaces_in_the_container(compose: dict[str, Any]) -> None:
     services = compose["services"]
-    for name in ("tracker-server", "tracker-server-hw", "registration-service"):
+    for name in ("tracker-server", "tracker-server-hw", "registration-service", "registration-service-hw"):
         assert _value(as_list(services[name]["command"]), "--host") == "0.0.0.0", name
     sim = as_list(services["vicra-sim"]["command"])
     assert _value(sim, "--tcp") == "0.0.0.0:8765"
@@ -104,6 +113,12 @@ def test_hardware_variant(compose: dict[str, Any]) -> None:
     mount = "./configs/roms/ndi:/app/configs/roms/ndi:ro"
     assert mount in hw["volumes"]
     assert (ROOT / "configs" / "roms" / "ndi").is_dir()
+    # and registration on the cart carries no simulator tip: collection waits for a pivot calibration
+    reg = as_list(compose["services"]["registration-service-hw"]["command"])
+    assert _value(reg, "--config") == "configs/registration-cart.yaml"
+    assert _value(reg, "--tracker") == "tracker-server:18944"
+    cart = yaml.safe_load((ROOT / "configs" / "registration-cart.yaml").read_text(encoding="utf-8"))
+    assert "tip_calibration" not in cart
 
 
 def test_health_checks_restart_and_sessions_volume(compose: dict[str, Any]) -> None:
@@ -113,9 +128,10 @@ def test_health_checks_restart_and_sessions_volume(compose: dict[str, Any]) -> N
         assert test[:4] == ["CMD", "python", "-m", "navdemo.healthcheck"], name
         assert svc["restart"] == "unless-stopped", name
     assert "sessions" in compose["volumes"]
-    reg = compose["services"]["registration-service"]
-    assert f"sessions:{SESSIONS_MOUNT}" in reg["volumes"]
-    assert _value(as_list(reg["command"]), "--session-dir") == SESSIONS_MOUNT
+    for name in ("registration-service", "registration-service-hw"):
+        reg = compose["services"][name]
+        assert f"sessions:{SESSIONS_MOUNT}" in reg["volumes"], name
+        assert _value(as_list(reg["command"]), "--session-dir") == SESSIONS_MOUNT, name
 
 
 def test_health_check_ports_match_the_served_ports(compose: dict[str, Any]) -> None:
@@ -124,6 +140,7 @@ def test_health_check_ports_match_the_served_ports(compose: dict[str, Any]) -> N
         "tracker-server": "18944",
         "tracker-server-hw": "18944",
         "registration-service": "18945",
+        "registration-service-hw": "18945",
     }
     for name, port in expected.items():
         endpoint = as_list(compose["services"][name]["healthcheck"]["test"])[-1]

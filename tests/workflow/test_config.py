@@ -22,6 +22,13 @@ def test_shipped_config_loads_with_sim_tip_calibration() -> None:
     assert config.model_file == BUNDLED_FEMUR
 
 
+def test_cart_config_loads_without_a_tip_calibration() -> None:
+    cart = load_config(ROOT / "configs" / "registration-cart.yaml")
+    sim = load_config(ROOT / "configs" / "registration.yaml")
+    assert cart.tip_calibration is None  # a real stylus: pivot calibration (or its own offset) first
+    assert cart.tracker == sim.tracker and cart.server == sim.server and cart.tools == sim.tools
+
+
 def test_empty_file_gives_defaults(tmp_path: Path) -> None:
     path = tmp_path / "c.yaml"
     path.write_text("")

@@ -438,3 +438,37 @@ async def test_a_changed_plan_withdraws_the_registration_and_unpairs_moved_landm
     assert len(withdrawn) == 1
     assert withdrawn[0].metadata["TransformValid"] == "0"
     np.testing.assert_array_equal(withdrawn[0].body.matrix, np.eye(4))  # type: ignore[attr-defined]
+
+
+async def test_without_a_tip_calibration_collection_is_refused_until_pivot_calibration(
+    config: ServiceConfig, femur_vertices: np.ndarray, tmp_path: Path
+) -> None:
+    from dataclasses import replace
+
+    cart = replace(config, tip_calibration=None)  # as configs/registration-cart.yaml: a real stylus
+    flow = Workflow(cart, PoseBook(cart.collection.pose_max_age_s))
+    flow.open()
+    feeder = Stylus(flow.poses)
+    task = asyncio.get_running_loop().create_task(feeder.run())
+    try:
+        await feeder.wait_frames(2)
+        plan = write_plan(tmp_path / "plan.csv", spread_points(femur_vertices, 4))
+        assert (await run(flow, "SetPlannedLandmarks", File=plan)).ok
+        before = snapshot(flow)
+        for name, attributes in (("CollectLandmark", {"Index": 1}), ("CollectSurfacePoint", {})):
+            reply = await run(flow, name, **attributes)
+            assert not reply.ok and "no stylus tip calibration" in reply.message, name
+        assert snapshot(flow) == before
+        assert (await run(flow, "StartPivotCalibration")).ok
+        feeder.noise_mm = 0.05
+        feeder.pivot_about = np.array([5.0, -3.0, 20.0])
+        await feeder.wait_frames(60)
+        pivot = await run(flow, "StopPivotCalibration")
+        assert pivot.ok, pivot.message
+        feeder.pivot_about = None
+        feeder.place_at_model_point(spread_points(femur_vertices, 4)[0])
+        assert (await run(flow, "CollectLandmark", Index=1)).ok
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        flow.close()

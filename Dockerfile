@@ -19,7 +19,13 @@ COPY tracker_server ./tracker_server
 COPY registration_service ./registration_service
 COPY vicra_sim ./vicra_sim
 COPY navdemo ./navdemo
-RUN pip install --no-cache-dir ".[registration]"
+# crcmod ships its C extension as source: build it (the CRCs are on the per-frame path), then drop the compiler.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install --no-cache-dir ".[registration]" \
+    && python -c "import crcmod._crcfunext" \
+    && apt-get purge -y --auto-remove gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
 
 # Configs (and the ROM files they reference, relative to each config) are read from /app/configs.
 COPY configs ./configs

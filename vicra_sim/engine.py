@@ -229,7 +229,7 @@ class VicraEngine:
             return frame_reply(reply)
         return reply
 
-    # --- helpers ------------------------------------------------------------------------------------------
+    # --- internals -----------------------------------------------------------------------------------------
     def _handle(self, text: str) -> PortHandle:
         if len(text) != 2 or not all(c in "0123456789abcdefABCDEF" for c in text):
             raise _Refusal(0x08)

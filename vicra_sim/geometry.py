@@ -1,4 +1,4 @@
-"""Small rigid-transform helpers (4x4 homogeneous matrices, mm)."""
+"""Small rigid-transform functions (4x4 homogeneous matrices, mm)."""
 
 from __future__ import annotations
 

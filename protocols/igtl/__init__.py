@@ -1,6 +1,6 @@
 """OpenIGTLink: sans-I/O codec (header v1/v2, metadata, CRC-64, bodies), PLUS commands, asyncio server/client.
 
-The codec and command helpers are importable from here; the transports live in
+The codec and command functions are importable from here; the transports live in
 :mod:`protocols.igtl.server` and :mod:`protocols.igtl.client`.
 """
 

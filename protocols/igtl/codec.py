@@ -541,7 +541,7 @@ def status_message(
 
 
 # --------------------------------------------------------------------------------------------------
-# Helpers
+# Internals and convenience constructors
 
 
 def _encode_text(text: str, encoding: int, what: str) -> bytes:

@@ -1,4 +1,4 @@
-"""TX and BX tracking replies (ndi-capi.md §6, §7, §8) and pose helpers."""
+"""TX and BX tracking replies (ndi-capi.md §6, §7, §8) and pose conversions."""
 
 from __future__ import annotations
 
@@ -279,7 +279,7 @@ def parse_bx_body(body: bytes) -> TrackingReply:
     return TrackingReply(tuple(tools), system_status)
 
 
-# --- pose helpers ------------------------------------------------------------------------------------
+# --- pose conversions -----------------------------------------------------------------------------------
 
 
 def quaternion_to_matrix(q: Quaternion) -> np.ndarray:

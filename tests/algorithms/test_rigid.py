@@ -1,4 +1,4 @@
-"""Rigid helpers against scipy's reference rotations."""
+"""Rigid-transform functions against scipy's reference rotations."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Fixtures and helpers for the OpenIGTLink tests."""
+"""Fixtures and shared functions for the OpenIGTLink tests."""
 
 from __future__ import annotations
 

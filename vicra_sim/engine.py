@@ -474,8 +474,9 @@ class VicraEngine:
 
     # --- tool identity ------------------------------------------------------------------------------------
     def _assign_tool_name(self, handle: PortHandle) -> str | None:
-        """Scene tool for an uploaded definition: by shipped part number, else by main type (2 pointer →
-        Stylus, 1 reference → Reference), else Tool; None when that scene tool is already taken."""
+        """Scene tool for an uploaded definition: by shipped part number (the only way to get Drill),
+        else by main type (2 pointer → Stylus, 1 reference → Reference), else Tool; None when that scene
+        tool is already taken."""
         d = handle.definition
         assert d is not None
         taken = {h.tool_name for h in self.handles.values() if h is not handle and h.initialized}

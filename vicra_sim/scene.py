@@ -14,7 +14,7 @@ import numpy as np
 from .geometry import apply, frame_facing, invert, is_rigid, rigid, rotation_about
 from .model import SurfaceModel
 
-TOOL_NAMES = ("Stylus", "Reference", "Tool")
+TOOL_NAMES = ("Stylus", "Reference", "Tool", "Drill")
 
 
 def _frozen(m: np.ndarray) -> np.ndarray:
@@ -36,6 +36,7 @@ FACING_SENSOR = np.column_stack([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0
 DEFAULT_REFERENCE_TO_TRACKER = _frozen(rigid(FACING_SENSOR, (-100.0, 0.0, -950.0)))
 DEFAULT_STYLUS_TO_TRACKER = _frozen(rigid(FACING_SENSOR, (40.0, -120.0, -900.0)))
 DEFAULT_TOOL_TO_TRACKER = _frozen(rigid(FACING_SENSOR, (0.0, 130.0, -1000.0)))
+DEFAULT_DRILL_TO_TRACKER = _frozen(rigid(FACING_SENSOR, (170.0, 90.0, -930.0)))
 
 # place_tip refuses points farther than this from the phantom surface.
 SURFACE_TOLERANCE_MM = 2.0
@@ -89,6 +90,7 @@ class Scene:
             "Stylus": DEFAULT_STYLUS_TO_TRACKER,
             "Reference": DEFAULT_REFERENCE_TO_TRACKER,
             "Tool": DEFAULT_TOOL_TO_TRACKER,
+            "Drill": DEFAULT_DRILL_TO_TRACKER,
         }
         for name, pose in defaults.items():
             self.tools.setdefault(name, ToolState(np.array(pose)))

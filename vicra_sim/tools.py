@@ -15,6 +15,7 @@ MANUFACTURER = "NAVREG"
 STYLUS_PART_NUMBER = "NAVREG-STYLUS-1"
 REFERENCE_PART_NUMBER = "NAVREG-REF-1"
 TOOL_PART_NUMBER = "NAVREG-TOOL-1"
+DRILL_PART_NUMBER = "NAVREG-DRILL-1"
 
 _NORMALS = np.tile([1.0, 0.0, 0.0], (4, 1))
 
@@ -51,9 +52,22 @@ TOOL = ToolDefinition(
     marker_normals=_NORMALS,
 )
 
+# A second user-defined tool (a tracked drill); recognised only by its part number.
+DRILL = ToolDefinition(
+    markers=np.array([[0.0, 0.0, 0.0], [0.0, 35.0, 30.0], [0.0, -25.0, 70.0], [0.0, 15.0, 110.0]]),
+    main_type=MAIN_TYPE_USER_DEFINED,
+    subtype=2,
+    min_markers=3,
+    max_marker_error_mm=0.75,
+    part_number=DRILL_PART_NUMBER,
+    manufacturer=MANUFACTURER,
+    marker_normals=_NORMALS,
+)
+
 # Scene tool name → (definition, .rom file name in configs/roms/)
 SHIPPED_TOOLS: dict[str, tuple[ToolDefinition, str]] = {
     "Stylus": (STYLUS, "stylus.rom"),
     "Reference": (REFERENCE, "reference.rom"),
     "Tool": (TOOL, "tool.rom"),
+    "Drill": (DRILL, "drill.rom"),
 }

@@ -24,6 +24,7 @@ ROMS = ROOT / "configs" / "roms"
 STYLUS_ROM = str(ROMS / "stylus.rom")
 REFERENCE_ROM = str(ROMS / "reference.rom")
 TOOL_ROM = str(ROMS / "tool.rom")
+DRILL_ROM = str(ROMS / "drill.rom")
 FEMUR_PATH = ROOT / "registration_service" / "data" / "ProximalFemur.ply"
 
 

@@ -22,6 +22,7 @@ from protocols.ndi import (
     parse_tx,
     pose_matrix,
 )
+from vicra_sim.control import Controller
 from vicra_sim.engine import EngineConfig, VicraEngine
 from vicra_sim.geometry import apply, invert, is_rigid, rotation_about
 from vicra_sim.make_roms import write_roms
@@ -33,9 +34,9 @@ from vicra_sim.scene import (
     STYLUS_TIP_TO_STYLUS,
     Scene,
 )
-from vicra_sim.tools import REFERENCE, STYLUS, TOOL
+from vicra_sim.tools import DRILL, REFERENCE, STYLUS, TOOL
 
-from .conftest import FEMUR_PATH, REFERENCE_ROM, ROMS, STYLUS_ROM, TOOL_ROM
+from .conftest import DRILL_ROM, FEMUR_PATH, REFERENCE_ROM, ROMS, STYLUS_ROM, TOOL_ROM
 
 MODEL = load_ply(FEMUR_PATH)
 
@@ -171,6 +172,29 @@ def test_tracking_reply_matches_the_scene(engine: VicraEngine, clock: Clock) -> 
     assert later.tools[0].frame == bx.tools[0].frame + 1 and later != bx
 
 
+def test_fourth_tool_is_tracked_at_its_ground_truth(engine: VicraEngine, clock: Clock) -> None:
+    handles = tracking(engine, [STYLUS_ROM, REFERENCE_ROM, TOOL_ROM, DRILL_ROM])
+    status = engine.status()["handles"]
+    assert isinstance(status, dict)
+    assert [status[f"{h:02X}"]["tool"] for h in handles] == ["Stylus", "Reference", "Tool", "Drill"]
+    controller = Controller(engine)
+    default = np.array(engine.scene.pose("Drill", clock.now))
+    moved = np.eye(4)
+    moved[:3, :3] = rotation_about((0.0, 1.0, 0.5), 20.0) @ default[:3, :3]
+    moved[:3, 3] = default[:3, 3] + (-30.0, 15.0, 40.0)
+    for expected in (default, moved):
+        if expected is moved:
+            assert controller.handle({"cmd": "move_tool", "tool": "Drill", "matrix": moved.tolist()})["ok"]
+        clock.now += 0.05
+        bx = parse_bx(cmd(engine, "BX", "0801"))
+        truth = np.array(controller.handle({"cmd": "ground_truth"})["tools"]["Drill"]["ToTracker"])  # type: ignore[index]
+        assert np.allclose(truth, expected)
+        drill = next(t for t in bx.tools if t.handle == handles[3])
+        assert drill.status is HandleStatus.VALID and drill.port_status == 0x31
+        assert np.abs(pose_matrix(drill)[:3, 3] - truth[:3, 3]).max() < 0.5
+        assert np.abs(pose_matrix(drill)[:3, :3] - truth[:3, :3]).max() < 0.01
+
+
 def test_frame_counter_wraps_and_resets(clock: Clock) -> None:
     engine = VicraEngine(
         Scene(MODEL), clock, EngineConfig(initial_frame=0xFFFFFFFE, frame_increment=3, rate_hz=20)
@@ -272,19 +296,21 @@ def test_faults(engine: VicraEngine, clock: Clock) -> None:
 
 def test_shipped_roms_are_reproducible_and_distinct(tmp_path: Path) -> None:
     written = write_roms(tmp_path)
-    assert sorted(p.name for p in written) == ["reference.rom", "stylus.rom", "tool.rom"]
+    names = ("stylus.rom", "reference.rom", "tool.rom", "drill.rom")
+    assert sorted(p.name for p in written) == sorted(names)
     for path in written:
         assert path.read_bytes() == (ROMS / path.name).read_bytes()
-    defs = [parse_rom((ROMS / name).read_bytes()) for name in ("stylus.rom", "reference.rom", "tool.rom")]
-    assert [d.main_type for d in defs] == [2, 1, 4]
+    defs = [parse_rom((ROMS / name).read_bytes()) for name in names]
+    assert [d.main_type for d in defs] == [2, 1, 4, 4]
     assert all(d.marker_count == 4 for d in defs)
-    assert defs == [STYLUS, REFERENCE, TOOL]
+    assert defs == [STYLUS, REFERENCE, TOOL, DRILL]
+    assert len({d.part_number for d in defs}) == 4
     dists = [
         np.sort(np.linalg.norm(d.markers[:, None] - d.markers[None], axis=2)[np.triu_indices(4, 1)])
         for d in defs
     ]
-    for i in range(3):
-        for j in range(i + 1, 3):
+    for i in range(len(defs)):
+        for j in range(i + 1, len(defs)):
             assert np.abs(dists[i] - dists[j]).max() > 5.0  # geometrically distinct
     assert build_rom(defs[0]) == (ROMS / "stylus.rom").read_bytes()
 

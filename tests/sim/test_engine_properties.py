@@ -91,7 +91,7 @@ requests = st.fixed_dictionaries(
         )
     },
     optional={
-        "tool": st.sampled_from(["Stylus", "Reference", "Tool", "Nope"]) | json_values,
+        "tool": st.sampled_from(["Stylus", "Reference", "Tool", "Drill", "Nope"]) | json_values,
         "point": json_values,
         "matrix": json_values,
         "center": json_values,

@@ -187,7 +187,8 @@ def test_fourth_tool_is_tracked_at_its_ground_truth(engine: VicraEngine, clock: 
             assert controller.handle({"cmd": "move_tool", "tool": "Drill", "matrix": moved.tolist()})["ok"]
         clock.now += 0.05
         bx = parse_bx(cmd(engine, "BX", "0801"))
-        truth = np.array(controller.handle({"cmd": "ground_truth"})["tools"]["Drill"]["ToTracker"])  # type: ignore[index]
+        tools = controller.handle({"cmd": "ground_truth"})["tools"]
+        truth = np.array(tools["Drill"]["ToTracker"])  # type: ignore[index]
         assert np.allclose(truth, expected)
         drill = next(t for t in bx.tools if t.handle == handles[3])
         assert drill.status is HandleStatus.VALID and drill.port_status == 0x31

@@ -3,15 +3,19 @@
 ``run()`` returns the Markdown section for BENCHMARKS.md (``python -m bench tracking``). Every figure is
 measured beside a minimal raw-socket sender in the same run:
 
-* **latency** — ``vicra-sim --pty`` at 250 Hz with three tools, tracker-server publishing four TRANSFORM
-  names per frame to four C++ reference receivers (``igtl_recv_count --latency``). Each TRANSFORM's header
-  timestamp is the wall-clock time the last byte of its BX reply arrived, so the receiver's
-  ``receive time - timestamp`` is the latency added by tracker-server from the end of the BX reply to the
-  TRANSFORM arriving. The baseline is a separate process that stamps ``time.time()``, encodes the same
-  TRANSFORM and writes it straight to the same four receivers.
+* **latency** — ``vicra-sim --pty`` at 250 Hz with four tools, tracker-server publishing five TRANSFORM
+  names per frame (each tool's pose and the stylus tip in the reference) to four C++ reference receivers
+  (``igtl_recv_count --latency``). Each TRANSFORM's header timestamp is the wall-clock time the last byte
+  of its BX reply arrived, so the receiver's ``receive time - timestamp`` is the latency added by
+  tracker-server from the end of the BX reply to the TRANSFORM arriving. The baseline is a separate
+  process that stamps ``time.time()``, encodes the same TRANSFORMs and writes them straight to the same
+  four receivers.
 * **fan-out** — TRANSFORM messages delivered per second to N receivers by the publisher + OpenIGTLink server
   on one asyncio thread, against a blocking ``sendall`` loop of pre-encoded bytes.
 * **idle CPU** — tracker-server with no clients and no tracker answering (device on a closed TCP port).
+
+vicra-sim and tracker-server run as ``python -m`` with this checkout first on ``PYTHONPATH``, so the code
+measured is the code next to this file.
 """
 
 from __future__ import annotations
@@ -31,7 +35,6 @@ import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
-BIN = ROOT / ".venv" / "bin"
 PEERS = Path(os.environ.get("IGTL_PEERS", ROOT / ".peers"))
 RECV = PEERS / "igtl_recv_count"
 ROMS = ROOT / "configs" / "roms"
@@ -39,9 +42,21 @@ ROMS = ROOT / "configs" / "roms"
 RATE_HZ = 250
 CLIENTS = 4
 DURATION_S = 6.0
-NAMES = ["StylusToTracker", "ReferenceToTracker", "ProbeToTracker", "StylusTipToReference"]
+# Tracker tool id → shipped ROM file (ids must not contain "To": transform names read "AToB").
+TOOLS = {"Stylus": "stylus.rom", "Reference": "reference.rom", "Probe": "tool.rom", "Drill": "drill.rom"}
+NAMES = [*(f"{tool}ToTracker" for tool in TOOLS), "StylusTipToReference"]
 FANOUT_CLIENTS = (1, 4, 8)
 FANOUT_DURATION_S = 3.0
+
+
+def _python_module(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+def _env() -> dict[str, str]:
+    """The environment for child processes: this checkout first on the import path."""
+    path = os.environ.get("PYTHONPATH")
+    return {**os.environ, "PYTHONPATH": str(ROOT) + (os.pathsep + path if path else "")}
 
 
 def _free_port() -> int:
@@ -110,11 +125,7 @@ def _bench_config(directory: Path, device: str) -> Path:
     config = {
         "device": {"url": device, "tracking_reply": "BX", "rate_hz": RATE_HZ, "reply_timeout_s": 0.5},
         "tool_reference_frame": "Tracker",
-        "tools": [
-            {"id": "Stylus", "rom_file": str(ROMS / "stylus.rom")},
-            {"id": "Reference", "rom_file": str(ROMS / "reference.rom")},
-            {"id": "Probe", "rom_file": str(ROMS / "tool.rom")},
-        ],
+        "tools": [{"id": tool, "rom_file": str(ROMS / rom)} for tool, rom in TOOLS.items()],
         "coordinate_definitions": [
             {
                 "from": "StylusTip",
@@ -160,21 +171,23 @@ def _latency_run(port: int, lat_dir: Path, tag: str) -> tuple[np.ndarray, list[d
 
 def measure_latency(work: Path) -> dict[str, object]:
     sim = subprocess.Popen(
-        [str(BIN / "vicra-sim"), "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"],
+        _python_module("vicra_sim.cli", "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"),
         stdout=subprocess.PIPE,
         stdin=subprocess.DEVNULL,
         text=True,
+        env=_env(),
     )
     assert sim.stdout is not None
     pty = sim.stdout.readline().strip()
     port = _free_port()
     config = _bench_config(work, f"serial://{pty}?baud=115200")
     server = subprocess.Popen(
-        [str(BIN / "tracker-server"), "--config", str(config), "--port", str(port)],
+        _python_module("tracker_server.cli", "--config", str(config), "--port", str(port)),
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        env=_env(),
     )
     try:
         _wait_port(port, server)
@@ -207,6 +220,7 @@ def measure_latency(work: Path) -> dict[str, object]:
             str(DURATION_S + 3),
         ],
         cwd=ROOT,
+        env=_env(),
     )
     try:
         _wait_port(base_port, sender)
@@ -258,10 +272,11 @@ def measure_polling(work: Path, seconds: float = 4.0) -> dict[str, float]:
     from tracker_server.transport import open_transport
 
     sim = subprocess.Popen(
-        [str(BIN / "vicra-sim"), "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"],
+        _python_module("vicra_sim.cli", "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"),
         stdout=subprocess.PIPE,
         stdin=subprocess.DEVNULL,
         text=True,
+        env=_env(),
     )
     assert sim.stdout is not None
     pty = sim.stdout.readline().strip()
@@ -310,7 +325,7 @@ async def _fanout_ours(clients: int) -> tuple[float, int]:
     loop = asyncio.get_running_loop()
     while len(server.igtl.clients) < clients:
         await asyncio.sleep(0.01)
-    poses = {name: np.eye(4) for name in ("Stylus", "Reference", "Probe")}
+    poses = {name: np.eye(4) for name in TOOLS}
     for i, m in enumerate(poses.values()):
         m[:3, 3] = (10.0 * i, 5.0, -900.0)
     frame_number = 0
@@ -374,10 +389,11 @@ def measure_idle_cpu(work: Path, seconds: float = 5.0) -> float:
     port = _free_port()
     config = _bench_config(work, f"socket://127.0.0.1:{dead_port}")
     server = subprocess.Popen(
-        [str(BIN / "tracker-server"), "--config", str(config), "--port", str(port)],
+        _python_module("tracker_server.cli", "--config", str(config), "--port", str(port)),
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        env=_env(),
     )
     try:
         _wait_port(port, server)
@@ -422,8 +438,9 @@ def run() -> str:
     lines = [
         "## Tracking (tracker-server)",
         "",
-        f"Latency: `vicra-sim --pty --rate-hz {RATE_HZ}` with 3 tools (Stylus, Reference, Probe), "
-        f"{len(NAMES)} TRANSFORM names per frame, {CLIENTS} C++ receivers (`igtl_recv_count --latency`), "
+        f"Latency: `vicra-sim --pty --rate-hz {RATE_HZ}` with {len(TOOLS)} tools ({', '.join(TOOLS)}), "
+        f"{len(NAMES)} TRANSFORM names per frame ({', '.join(NAMES)}), "
+        f"{CLIENTS} C++ receivers (`igtl_recv_count --latency`), "
         f"{DURATION_S:.0f} s. Latency = receive time - TRANSFORM timestamp, where the timestamp is the arrival "
         "of the BX reply's last byte; the baseline stamps, encodes and writes straight to the same receivers.",
         "",

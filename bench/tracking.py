@@ -3,8 +3,8 @@
 ``run()`` returns the Markdown section for BENCHMARKS.md (``python -m bench tracking``). Every figure is
 measured beside a minimal raw-socket sender in the same run:
 
-* **latency** — ``vicra-sim --pty`` at 250 Hz with four tools, tracker-server publishing five TRANSFORM
-  names per frame (each tool's pose and the stylus tip in the reference) to four C++ reference receivers
+* **latency** — ``vicra-sim --pty`` at 250 Hz with four tools, tracker-server publishing one TRANSFORM per
+  tool per frame (``<Tool>ToTracker``, as PlusServer with four tools) to four C++ reference receivers
   (``igtl_recv_count --latency``). Each TRANSFORM's header timestamp is the wall-clock time the last byte
   of its BX reply arrived, so the receiver's ``receive time - timestamp`` is the latency added by
   tracker-server from the end of the BX reply to the TRANSFORM arriving. The baseline is a separate
@@ -44,7 +44,7 @@ CLIENTS = 4
 DURATION_S = 6.0
 # Tracker tool id → shipped ROM file (ids must not contain "To": transform names read "AToB").
 TOOLS = {"Stylus": "stylus.rom", "Reference": "reference.rom", "Probe": "tool.rom", "Drill": "drill.rom"}
-NAMES = [*(f"{tool}ToTracker" for tool in TOOLS), "StylusTipToReference"]
+NAMES = [f"{tool}ToTracker" for tool in TOOLS]
 FANOUT_CLIENTS = (1, 4, 8)
 FANOUT_DURATION_S = 3.0
 

@@ -195,26 +195,13 @@ class NdiSession:
                 try:
                     self._set_state("connecting")
                     self.connect()
-                    if failing:
-                        logger.info("tracker connection restored on %s", self._transport.url.text)
-                    failing = False
-                    backoff = BACKOFF_MIN_S
-                    self._set_state("tracking")
+                    self._connected(failing)
+                    failing, backoff = False, BACKOFF_MIN_S
                     self.track()
                     continue
-                except (TransportError, NdiProtocolError, SessionError, ValueError) as exc:
-                    self.last_error = str(exc)
-                    if failing:
-                        logger.debug("tracker reconnect failed: %s", exc)
-                    else:
-                        logger.warning("tracker: %s; reconnecting", exc)
-                except Exception as exc:  # a bug must not silently end tracking: log it and start over
-                    logger.exception("unexpected error in the tracker session")
-                    self.last_error = f"{type(exc).__name__}: {exc}"
+                except Exception as exc:  # a bug must not silently end tracking either: logged, start over
+                    self._lost(exc, failing)
                 failing = True
-                self.reconnects += 1
-                self._set_state("reconnecting", self.last_error)
-                self._close_port()
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, BACKOFF_MAX_S)
         finally:
@@ -234,6 +221,26 @@ class NdiSession:
         with contextlib.suppress(TransportError):
             self._transport.close()
         self._set_state("stopped")
+
+    def _connected(self, was_failing: bool) -> None:
+        if was_failing:
+            logger.info("tracker connection restored on %s", self._transport.url.text)
+        self._set_state("tracking")
+
+    def _lost(self, exc: Exception, was_failing: bool) -> None:
+        """Record why the session ended (quietly while already reconnecting) and close the port."""
+        if isinstance(exc, (TransportError, NdiProtocolError, SessionError, ValueError)):
+            self.last_error = str(exc)
+            if was_failing:
+                logger.debug("tracker reconnect failed: %s", exc)
+            else:
+                logger.warning("tracker: %s; reconnecting", exc)
+        else:
+            logger.error("unexpected error in the tracker session", exc_info=exc)
+            self.last_error = f"{type(exc).__name__}: {exc}"
+        self.reconnects += 1
+        self._set_state("reconnecting", self.last_error)
+        self._close_port()
 
     def _close_port(self) -> None:
         close_port = getattr(self._transport, "close_port", None)
@@ -537,26 +544,13 @@ class NdiSession:
                 try:
                     self._set_state("connecting")
                     await loop.run_in_executor(None, self.connect)
-                    if failing:
-                        logger.info("tracker connection restored on %s", self._transport.url.text)
-                    failing = False
-                    backoff = BACKOFF_MIN_S
-                    self._set_state("tracking")
+                    self._connected(failing)
+                    failing, backoff = False, BACKOFF_MIN_S
                     await self.track_async()
                     continue
-                except (TransportError, NdiProtocolError, SessionError, ValueError) as exc:
-                    self.last_error = str(exc)
-                    if failing:
-                        logger.debug("tracker reconnect failed: %s", exc)
-                    else:
-                        logger.warning("tracker: %s; reconnecting", exc)
-                except Exception as exc:  # a bug must not silently end tracking: log it and start over
-                    logger.exception("unexpected error in the tracker session")
-                    self.last_error = f"{type(exc).__name__}: {exc}"
+                except Exception as exc:  # a bug must not silently end tracking either: logged, start over
+                    self._lost(exc, failing)
                 failing = True
-                self.reconnects += 1
-                self._set_state("reconnecting", self.last_error)
-                self._close_port()
                 await asyncio.sleep(backoff)
                 backoff = min(backoff * 2, BACKOFF_MAX_S)
         finally:

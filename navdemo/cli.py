@@ -14,7 +14,6 @@ import logging
 import signal
 import sys
 import time
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from types import FrameType
 
@@ -31,17 +30,11 @@ from navdemo.workflow import (
     InputError,
     format_table,
 )
+from protocols import package_version
 
 logger = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_SERVICE = 0, 1, 2, 3
-
-
-def _version() -> str:
-    try:
-        return version("navreg")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--print-commands", action="store_true", help="print the service commands as JSON and exit"
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     return parser
 
 
@@ -163,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(demo.commands, indent=2))
         return EXIT_OK
 
-    demo.say(f"navdemo {_version()}: output in {options.out}")
+    demo.say(f"navdemo {package_version()}: output in {options.out}")
     try:
         demo.prepare_inputs()  # before anything is written or started
     except InputError as exc:

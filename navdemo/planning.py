@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from vicra_sim.model import closest_points_on_triangles
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -113,37 +115,10 @@ def nearest_vertex(surface: Surface, point: FloatArray) -> int:
 
 
 def closest_point_on_surface(surface: Surface, point: FloatArray) -> FloatArray:
-    """The exact closest point of the triangle mesh to ``point``: the closest point on each triangle by
-    its Voronoi regions (Ericson, Real-Time Collision Detection, 5.1.5), vectorised over all triangles."""
+    """The exact closest point of the triangle mesh to ``point``."""
     p = np.asarray(point, dtype=np.float64)
-    a, b, c = (surface.vertices[surface.triangles[:, k]] for k in range(3))
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = va + vb + vc
-        v_in, w_in = vb / denom, vc / denom
-        t_ab = d1 / (d1 - d3)
-        t_ac = d2 / (d2 - d6)
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-    result = a + ab * v_in[:, None] + ac * w_in[:, None]  # inside the face
-    regions = [
-        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), b + (c - b) * t_bc[:, None]),  # edge BC
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * t_ac[:, None]),  # edge AC
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * t_ab[:, None]),  # edge AB
-        ((d6 >= 0) & (d5 <= d6), c),  # vertex C
-        ((d3 >= 0) & (d4 <= d3), b),  # vertex B
-        ((d1 <= 0) & (d2 <= 0), a),  # vertex A
-    ]
-    for mask, value in regions:  # later regions take precedence, as in Ericson's early returns
-        result = np.where(mask[:, None], value, result)
-    result = np.where(np.isfinite(result), result, a)  # degenerate faces: their first vertex
-    nearest = int(np.argmin(np.linalg.norm(result - p, axis=1)))
-    return np.asarray(result[nearest], dtype=np.float64)
+    candidates = closest_points_on_triangles(p, surface.vertices[surface.triangles])
+    return np.asarray(candidates[int(np.argmin(np.linalg.norm(candidates - p, axis=1)))], dtype=np.float64)
 
 
 def touched_point(

@@ -11,20 +11,13 @@ import contextlib
 import logging
 import signal
 import sys
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+from protocols import package_version
 from registration_service.config import ConfigError, ServiceConfig, load_config, parse_endpoint
 from registration_service.session import SessionDirInUse, lock_session_dir
 
 logger = logging.getLogger(__name__)
-
-
-def _version() -> str:
-    try:
-        return version("navreg")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
             "onto a bone model and publishes ReferenceToRas to OpenIGTLink clients (3D Slicer, regctl)."
         ),
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     parser.add_argument(
         "--config", type=Path, help="YAML config (configs/registration.yaml); default: built-in"
     )

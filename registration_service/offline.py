@@ -14,12 +14,12 @@ import argparse
 import logging
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from protocols import package_version
 from registration_service.io.mesh import MeshFormatError, load_mesh
 from registration_service.io.points import PointFormatError, PointSet, load_points
 from registration_service.io.transforms import TransformFormatError, read_itk_transform, write_itk_transform
@@ -100,17 +100,10 @@ def add_register_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="T.h5|.tfm",
         help="known ReferenceToRas (ITK file): adds the ground-truth TRE over the model to the report",
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     parser.add_argument(
         "-v", "--verbose", action="count", default=argparse.SUPPRESS, help="more logging (repeat for more)"
     )
-
-
-def _version() -> str:
-    try:
-        return metadata.version("navreg")
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 class _BadInput(Exception):

@@ -17,9 +17,9 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
+from protocols import package_version
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import IgtlError, Message, PointBody, StringBody, TransformBody
 from protocols.igtl.commands import build_command_message, parse_command_reply
@@ -27,13 +27,6 @@ from protocols.igtl.commands import build_command_message, parse_command_reply
 EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_NO_REPLY = 0, 1, 2, 3
 
 logger = logging.getLogger(__name__)
-
-
-def _version() -> str:
-    try:
-        return version("navreg")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def parse_attributes(items: list[str]) -> dict[str, str]:
@@ -200,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit codes: 0 SUCCESS, 1 FAIL, 2 bad usage, 3 no connection or timeout. "
         "Example: regctl CollectLandmark Index=1",
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     parser.add_argument("--host", default="127.0.0.1", help="registration-service host (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=18945, help="registration-service port (default 18945)")
     parser.add_argument("--legacy", action="store_true", help="send as STRING CMD_<id> (reply ACK_<id>)")

@@ -11,18 +11,11 @@ import asyncio
 import logging
 import signal
 import sys
-from importlib.metadata import PackageNotFoundError, version
 
+from protocols import package_version
 from tracker_server.config import DEFAULT_HOST, DEFAULT_PORT, ConfigError, load_config, with_overrides
 
 logger = logging.getLogger(__name__)
-
-
-def _version() -> str:
-    try:
-        return version("navreg")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Read an NDI Polaris tracker (serial, TCP or the simulator) and publish its tool poses as "
         "OpenIGTLink TRANSFORM messages, as PlusServer does.",
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     parser.add_argument("--config", help="YAML config (configs/*.yaml) or PLUS device-set XML")
     parser.add_argument(

@@ -13,10 +13,10 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 
+from protocols import package_version
 from protocols.igtl.commands import CommandRequest, CommandResult
 from tracker_server.config import ConfigError, TrackerConfig, parse_matrix, split_transform_name
 from tracker_server.repository import Pose, ToolStatus, TransformRepository
@@ -28,13 +28,6 @@ logger = logging.getLogger(__name__)
 CHANNEL_ID = "TrackerStream"
 DEVICE_ID = "TrackerDevice"
 DEVICE_TYPES = ("NDITracker", "PolarisTracker")
-
-
-def package_version() -> str:
-    try:
-        return version("navreg")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 def _matrix_text(matrix: np.ndarray) -> str:

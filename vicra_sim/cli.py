@@ -8,9 +8,10 @@ import logging
 import signal
 import sys
 import time
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from protocols import package_version
 
 if TYPE_CHECKING:
     from .scene import Scene
@@ -23,13 +24,6 @@ logger = logging.getLogger(__name__)
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "registration_service" / "data" / "ProximalFemur.ply"
 DEFAULT_TCP_PORT = 8765
 DEFAULT_FREEZE_TAG = "Polaris Vicra Rev 007.000"  # equal to engine.DEFAULT_FREEZE_TAG (tested)
-
-
-def _version() -> str:
-    try:
-        return version("navreg")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def _host_port(text: str, default_port: int | None = None) -> tuple[str, int]:
@@ -85,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-strict-baud", action="store_true", help="answer even when the host baud differs")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
-    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    p.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     return p
 
 

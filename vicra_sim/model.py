@@ -59,7 +59,14 @@ class SurfaceModel:
 
 
 def _point_triangle_sq_distances(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Squared distance from p to each triangle (Ericson, Real-Time Collision Detection §5.1.5)."""
+    """Squared distance from p to each triangle."""
+    closest = closest_points_on_triangles(p, tri)
+    return np.einsum("ij,ij->i", closest - p, closest - p)
+
+
+def closest_points_on_triangles(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """The closest point to p on each triangle (T, 3, 3), by Voronoi regions (Ericson, Real-Time Collision
+    Detection §5.1.5), vectorised over the triangles; a degenerate face gives its first vertex."""
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     ab, ac, ap = b - a, c - a, p - a
     d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
@@ -90,7 +97,7 @@ def _point_triangle_sq_distances(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     choices = [a, b, c, a + ab * t_ab[:, None], a + ac * t_ac[:, None], b + (c - b) * t_bc[:, None]]
     for cond, choice in reversed(list(zip(conds, choices, strict=True))):
         closest = np.where(cond[:, None], choice, closest)
-    return np.einsum("ij,ij->i", closest - p, closest - p)
+    return np.asarray(closest)
 
 
 def load_ply(path: str | Path) -> SurfaceModel:

@@ -2,8 +2,10 @@
 
 Writes one Markdown section (``python -m bench registration``). Every scenario runs the same trials through
 (1) ``register_surface`` (joint landmark + robust point-to-plane on the exact mesh), (2) SlicerIGT's
-vtkLandmarkTransform + vtkIterativeClosestPointTransform (100 iterations, VTK defaults) and (3) the
-perfect-correspondence floor (paired-point fit of the noisy surface points onto the points truly touched).
+vtkLandmarkTransform + vtkIterativeClosestPointTransform (100 iterations, VTK defaults) on the surface points,
+as its Fiducials-Model Registration module is used, (3) the same with the landmarks added to the ICP points
+(what a user can do by hand) and (4) the perfect-correspondence floor (paired-point fit of the noisy surface
+points onto the points truly touched).
 """
 
 from __future__ import annotations
@@ -35,12 +37,14 @@ TIMING_REPEATS = 3
 TRIALS = int(os.environ.get("NAVREG_BENCH_TRIALS", "400"))
 SEED = 20261212
 SUCCESS_MM = 2.0
-SCENARIOS = [  # (name, landmark error mm, surface points, outlier fraction)
-    ("LE 1.5 mm, 10 points", 1.5, 10, 0.0),
-    ("LE 3 mm, 10 points", 3.0, 10, 0.0),
-    ("LE 1.5 mm, 10 points, 10% outliers", 1.5, 10, 0.1),
-    ("LE 1.5 mm, 30 points", 1.5, 30, 0.0),
-    ("LE 1.5 mm, 100 points", 1.5, 100, 0.0),
+SCENARIOS = [  # (name, landmark error mm, surface points, outlier fraction, how landmarks are touched)
+    ("LE 1.5 mm, 10 points", 1.5, 10, 0.0, "on-bone"),
+    ("LE 3 mm, 10 points", 3.0, 10, 0.0, "on-bone"),
+    ("LE 1.5 mm, 10 points, 10% outliers", 1.5, 10, 0.1, "on-bone"),
+    ("LE 1.5 mm, 30 points", 1.5, 30, 0.0, "on-bone"),
+    ("LE 1.5 mm, 100 points", 1.5, 100, 0.0, "on-bone"),
+    # Not a target: landmarks NOT on the bone (isotropic 3D error), to show what the on-bone model costs then.
+    ("LE 1.5 mm, 10 points, landmarks off the bone", 1.5, 10, 0.0, "off-bone"),
 ]
 
 
@@ -90,23 +94,22 @@ def run() -> str:
     rng = np.random.default_rng(SEED)
 
     rows = []
-    for name, landmark_error, count, outlier_fraction in SCENARIOS:
-        ours, slicer, floor = MethodRecord(), MethodRecord(), MethodRecord()
+    for name, landmark_error, count, outlier_fraction, landmarks in SCENARIOS:
+        ours, ours_3d, slicer, slicer_landmarks, floor = (MethodRecord() for _ in range(5))
         flagged_bad = bad = flagged = failed = 0
         expected_rms, measured_rms, paper_metric, worst_error = [], [], [], []
         for _ in range(TRIALS):
-            trial = protocol.trial(rng, count, landmark_error, outlier_fraction)
-            result, took, cpu = _timed(
-                partial(
-                    register_surface,
-                    model,
-                    trial.surface_measured,
-                    trial.landmarks_measured,
-                    trial.landmarks_planned,
-                    tracker_noise_mm=TRACKER_NOISE_MM,
-                    landmark_error_mm=landmark_error,
-                )
+            trial = protocol.trial(rng, count, landmark_error, outlier_fraction, landmarks)
+            register = partial(
+                register_surface,
+                model,
+                trial.surface_measured,
+                trial.landmarks_measured,
+                trial.landmarks_planned,
+                tracker_noise_mm=TRACKER_NOISE_MM,
+                landmark_error_mm=landmark_error,
             )
+            result, took, cpu = _timed(register)
             ours.times_ms.append(took)
             ours.cpu_ms.append(cpu)
             errors = protocol.target_errors(result.matrix, trial.true_matrix)
@@ -123,6 +126,11 @@ def run() -> str:
             measured_rms.append(float(np.sqrt(np.mean(errors**2))))
             paper_metric.append(result.surface_distance_mm["mean"])
             worst_error.append(float(errors.max()))
+
+            as_points_only, took, cpu = _timed(partial(register, landmarks_on_surface=False))
+            ours_3d.times_ms.append(took)
+            ours_3d.cpu_ms.append(cpu)
+            ours_3d.errors.append(protocol.target_errors(as_points_only.matrix, trial.true_matrix))
 
             matrix, took, cpu = _timed(
                 partial(
@@ -147,14 +155,24 @@ def run() -> str:
                     "min": distances.min(),
                 }
             )
+            with_landmarks = slicerigt_register(
+                polydata,
+                np.vstack([trial.surface_measured, trial.landmarks_measured]),
+                trial.landmarks_measured,
+                trial.landmarks_planned,
+            )
+            slicer_landmarks.errors.append(protocol.target_errors(with_landmarks, trial.true_matrix))
             ideal = rigid_fit(trial.surface_measured, trial.surface_true)
             floor.errors.append(protocol.target_errors(ideal, trial.true_matrix))
         rows.append(
             {
                 "name": name,
                 "count": count,
+                "targeted": landmarks == "on-bone",
                 "ours": ours.summary(),
+                "ours_3d": ours_3d.summary(),
                 "slicer": slicer.summary(),
+                "slicer_landmarks": slicer_landmarks.summary(),
                 "floor": floor.summary(),
                 "flag_rate_bad": flagged_bad / bad if bad else 1.0,
                 "bad": bad,
@@ -172,8 +190,10 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
         "## Registration accuracy and speed (simulated protocol on the bundled femur)",
         "",
         f"CT model: the bundled femur loop-subdivided twice ({faces} faces). Per trial: a random true pose; 4 planned "
-        "landmarks (farthest-point spread over the bone, cap excluded) touched with isotropic localisation error "
-        f"(RMS 3D = the landmark error, LE) plus {TRACKER_NOISE_MM} mm RMS tracker noise; surface points uniform on an "
+        "landmarks (farthest-point spread over the bone, cap excluded) touched with the stylus on the bone: the tip "
+        "misplaced along the bone (Gaussian in the tangent plane, RMS = the landmark error, LE, then onto the "
+        f"surface) plus {TRACKER_NOISE_MM} mm RMS tracker noise (the last scenario draws LE isotropically in 3D "
+        "instead, landmarks not touched on the bone); surface points uniform on an "
         f"exposed patch (bone within {PATCH_RADIUS_MM:g} mm of the greater trochanter's lateral point) with "
         f"{TRACKER_NOISE_MM} mm RMS noise; outliers lifted 3-10 mm off the bone along the normal. TRE at 51 held-out "
         f"targets (50 spread over the bone surface + the centre of the bone). {TRIALS} trials per scenario, seed "
@@ -185,7 +205,9 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
     for row in rows:
         for key, label in (
             ("ours", "navreg (joint robust)"),
+            ("ours_3d", "navreg, landmarks as 3D points only"),
             ("slicer", "SlicerIGT pipeline"),
+            ("slicer_landmarks", "SlicerIGT, landmarks added to the ICP points"),
             ("floor", "perfect correspondences"),
         ):
             s = row[key]
@@ -250,11 +272,16 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
             ", ".join(f"{row['flag_rate_bad']:.0%} of {row['bad']}" for row in rows),
         )
     )
-    speedup = min(row["slicer"]["time_ms"] / row["ours"]["time_ms"] for row in rows)
+    targeted = [row for row in rows if row["targeted"]]
+    speedup = min(row["slicer"]["time_ms"] / row["ours"]["time_ms"] for row in targeted)
     checks.append(
-        ("warm registration ≥ 10x faster than SlicerIGT (every scenario)", speedup >= 10, f"≥ {speedup:.1f}x")
+        (
+            "warm registration ≥ 10x faster than SlicerIGT (every scenario with landmarks on the bone)",
+            speedup >= 10,
+            f"≥ {speedup:.1f}x",
+        )
     )
-    t10 = max(row["ours"]["time_ms"] for row in rows if row["count"] == 10)
+    t10 = max(row["ours"]["time_ms"] for row in targeted if row["count"] == 10)
     t100 = by_name["LE 1.5 mm, 100 points"]["ours"]["time_ms"]
     checks.append(
         ("warm registration ≤ 3 ms at 10 points", t10 <= 3.0, f"{t10:.2f} ms (slowest 10-point scenario)")

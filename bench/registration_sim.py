@@ -3,12 +3,18 @@
 A "CT model" (the femur subdivided to ~50k faces), an exposed patch of bone the surgeon can reach, four
 well-spread planned landmarks, held-out targets over the bone, and trials: a random true pose, measured
 landmarks with localisation error, surface points on the patch with tracker noise, optional outliers.
+
+A landmark is touched with the stylus on the bone: the surgeon misplaces the tip along the bone (a Gaussian
+offset in the tangent plane at the planned point, RMS = the landmark error, then back onto the surface), and
+the tracker adds its noise. ``landmarks="off-bone"`` draws the error isotropically in 3D instead (the tip up to
+a millimetre or two inside or above the bone): the model of landmarks that are not touched on the surface.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -34,6 +40,11 @@ def load_ct_model(subdivisions: int = 2) -> tuple[FloatArray, NDArray[np.int64]]
     if subdivisions:
         mesh = mesh.subdivide_loop(number_of_iterations=subdivisions)
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64)
+
+
+def _tensor(array: NDArray[Any]) -> Any:
+    tensor_type: Any = o3d.core.Tensor  # open3d's stubs do not accept numpy arrays
+    return tensor_type(np.ascontiguousarray(array))
 
 
 def farthest_points(points: FloatArray, count: int, first: int) -> NDArray[np.intp]:
@@ -77,18 +88,26 @@ class Protocol:
         cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         self.areas = np.linalg.norm(cross, axis=1) / 2
         self.normals = cross / np.maximum(2 * self.areas, 1e-12)[:, None]
+        vertex_normals = np.zeros_like(vertices)
+        for corner in range(3):
+            np.add.at(vertex_normals, triangles[:, corner], cross)
+        self.vertex_normals = vertex_normals / np.linalg.norm(vertex_normals, axis=1, keepdims=True)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(_tensor(vertices.astype(np.float32)), _tensor(triangles.astype(np.uint32)))
         centres = corners.mean(axis=1)
         bone_vertex = vertices[:, 2] < CAP_MARGIN_Z_MM
         bone_face = corners[:, :, 2].max(axis=1) < CAP_MARGIN_Z_MM
         bone_points = vertices[bone_vertex]
-        # Exposed patch: a 30 mm ball around the most lateral point of the proximal half (greater trochanter side).
+        # Exposed patch: a PATCH_RADIUS_MM ball around the most lateral point of the proximal half (greater trochanter side).
         proximal = bone_points[bone_points[:, 2] < 0]
         self.patch_centre = proximal[np.argmax(proximal[:, 0])]
         self.patch_faces = np.flatnonzero(
             bone_face & (np.linalg.norm(centres - self.patch_centre, axis=1) < PATCH_RADIUS_MM)
         )
         start = int(np.argmin(np.linalg.norm(bone_points - self.patch_centre, axis=1)))
-        self.landmarks = bone_points[farthest_points(bone_points, 4, start)]
+        landmark_vertices = np.flatnonzero(bone_vertex)[farthest_points(bone_points, 4, start)]
+        self.landmarks = vertices[landmark_vertices]
+        self.landmark_normals = self.vertex_normals[landmark_vertices]
         targets = bone_points[farthest_points(bone_points, n_targets, start)]
         volume_centre = (self.areas @ centres) / self.areas.sum()
         self.targets = np.vstack([targets, volume_centre])
@@ -108,12 +127,33 @@ class Protocol:
         )
         return points, self.normals[faces]
 
+    def on_bone(self, points: FloatArray) -> FloatArray:
+        """The closest points on the bone surface."""
+        answer = self.scene.compute_closest_points(_tensor(points.astype(np.float32)))
+        return np.asarray(answer["points"].numpy(), dtype=np.float64)
+
+    def touch_landmarks(
+        self, rng: np.random.Generator, landmark_error_mm: float, landmarks: str
+    ) -> FloatArray:
+        """Where the stylus tip is when the surgeon touches each planned landmark (model frame, no tracker noise)."""
+        if landmarks == "off-bone":
+            return self.landmarks + rng.normal(
+                scale=landmark_error_mm / np.sqrt(3), size=self.landmarks.shape
+            )
+        if landmarks != "on-bone":
+            raise ValueError(f"landmarks must be 'on-bone' or 'off-bone', got {landmarks!r}")
+        offset = rng.normal(scale=landmark_error_mm / np.sqrt(2), size=self.landmarks.shape)
+        normals = self.landmark_normals
+        offset -= (offset * normals).sum(axis=1, keepdims=True) * normals
+        return self.on_bone(self.landmarks + offset)
+
     def trial(
         self,
         rng: np.random.Generator,
         n_surface: int,
         landmark_error_mm: float,
         outlier_fraction: float = 0.0,
+        landmarks: str = "on-bone",
     ) -> Trial:
         rotation = random_rotation(rng)
         translation = rng.normal(scale=100.0, size=3)
@@ -124,10 +164,8 @@ class Protocol:
         outliers = rng.choice(n_surface, size=int(round(outlier_fraction * n_surface)), replace=False)
         # An outlier: the stylus was lifted off the bone (soft tissue, air) by 3-10 mm.
         noisy[outliers] += normals[outliers] * rng.uniform(3.0, 10.0, size=(outliers.size, 1))
-        touched = (
-            self.landmarks
-            + rng.normal(scale=landmark_error_mm / np.sqrt(3), size=self.landmarks.shape)
-            + rng.normal(scale=TRACKER_NOISE_MM / np.sqrt(3), size=self.landmarks.shape)
+        touched = self.touch_landmarks(rng, landmark_error_mm, landmarks) + rng.normal(
+            scale=TRACKER_NOISE_MM / np.sqrt(3), size=self.landmarks.shape
         )
         to_reference = lambda p: (p - translation) @ rotation  # noqa: E731
         return Trial(

@@ -35,5 +35,6 @@ registration:
   fle_mm: 1.5                  # landmark localisation error (RMS 3D, mm): FRE gate and expected TRE
   tracker_noise_mm: 0.25       # Vicra RMS noise (mm): surface-point weighting and expected TRE
   max_iterations: 100          # surface registration iterations (RegisterSurface MaxIterations overrides)
+  landmarks_on_surface: true   # landmarks are touched on the bone; false for divots, bone screws or skin markers
 
 session_dir: ../sessions

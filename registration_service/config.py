@@ -59,6 +59,8 @@ class RegistrationSettings:
     fle_mm: float = 1.5  # landmark localisation error (RMS 3D): touching an anatomical landmark
     tracker_noise_mm: float = 0.25
     max_iterations: int = 100
+    # Landmarks are touched on the bone: they also count as surface points (false for divots, screws, skin).
+    landmarks_on_surface: bool = True
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,13 @@ def _number(
     if not math.isfinite(value) or (positive and value <= 0):
         raise ConfigError(key, f"must be a finite number > 0, got {value!r}")
     return float(value)
+
+
+def _boolean(data: Mapping[str, Any], name: str, default: bool, prefix: str) -> bool:
+    value = data.get(name, default)
+    if not isinstance(value, bool):
+        raise ConfigError(f"{prefix}.{name}", f"must be true or false, got {value!r}")
+    return value
 
 
 def _integer(data: Mapping[str, Any], name: str, default: int, prefix: str, minimum: int) -> int:
@@ -287,6 +296,9 @@ def config_from_mapping(raw: Any, base: Path) -> ServiceConfig:
             ),
             max_iterations=_integer(
                 registration, "max_iterations", defaults_r.max_iterations, "registration", 1
+            ),
+            landmarks_on_surface=_boolean(
+                registration, "landmarks_on_surface", defaults_r.landmarks_on_surface, "registration"
             ),
         ),
         session_dir=session_dir,

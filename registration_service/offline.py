@@ -82,6 +82,12 @@ def add_register_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-iterations", type=_count, default=None, help="surface registration iteration limit"
     )
     parser.add_argument(
+        "--landmarks-off-surface",
+        action="store_true",
+        help="the landmarks were not touched on the bone (divots, screws, skin markers): use them as 3D points "
+        "only, not also as surface points",
+    )
+    parser.add_argument(
         "--transform",
         type=Path,
         metavar="OUT.h5|.tfm",
@@ -190,6 +196,7 @@ def _run(args: argparse.Namespace) -> int:
                 tracker_noise_mm=args.noise_mm,
                 landmark_error_mm=args.fle_mm,
                 max_iterations=args.max_iterations,
+                landmarks_on_surface=not args.landmarks_off_surface,
             )
             timing["surface_registration"] = (time.perf_counter() - started) * 1e3
     except RegistrationInputError as err:

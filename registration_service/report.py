@@ -169,6 +169,12 @@ def _surface_section(result: SurfaceResult) -> dict[str, Any]:
         "status": result.status,
         "warnings": list(result.warnings),
     }
+    if result.landmarks_on_surface:
+        section["landmarks_on_surface"] = list(result.landmarks_on_surface)
+        # null where a landmark was not used as a surface point
+        section["landmark_surface_distance_mm"] = [
+            float(d) if np.isfinite(d) else None for d in result.landmark_surface_distance_mm
+        ]
     for key in ("expected_tre_max_mm", "inlier_distance_mm", "starts", "objective"):
         value = getattr(result, key, None)
         if value is not None and not (isinstance(value, dict) and not value):

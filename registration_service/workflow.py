@@ -606,6 +606,7 @@ class Workflow:
         iterations = max_iterations or self.config.registration.max_iterations
         noise = float(options.pop("tracker_noise_mm", self.config.registration.tracker_noise_mm))
         landmark_error = float(options.pop("landmark_error_mm", self.config.registration.fle_mm))
+        options.setdefault("landmarks_on_surface", self.config.registration.landmarks_on_surface)
         started = time.perf_counter()
         try:
             result = await asyncio.to_thread(

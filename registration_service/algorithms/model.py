@@ -31,6 +31,7 @@ class PreparedModel:
     vertices: FloatArray  # (N, 3)
     triangles: IntArray  # (M, 3), degenerate faces removed
     face_normals: FloatArray  # (M, 3) unit
+    vertex_normals: FloatArray  # (N, 3) unit, area-weighted mean of the adjacent faces' normals
     face_areas: FloatArray  # (M,) mm²
     centroid: FloatArray  # (3,) area-weighted surface centroid: the "model centre" for expected TRE
     diameter_mm: float  # bounding-box diagonal
@@ -51,6 +52,20 @@ class PreparedModel:
         closest = answer["points"].numpy().astype(np.float64)
         faces = answer["primitive_ids"].numpy().astype(np.int64)
         return closest, faces
+
+    def smooth_normals(self, points: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Distance of each point to the mesh (N,) and the mesh's smooth normal at its closest point (N, 3):
+        the vertex normals interpolated with the barycentric coordinates of the closest point (Phong), so a
+        point on an edge or a vertex gets a well-defined normal."""
+        closest, faces = self.closest_points(points)
+        corners = self.vertices[self.triangles[faces]]
+        weights = _barycentric(closest, corners)
+        normals = np.einsum("nk,nki->ni", weights, self.vertex_normals[self.triangles[faces]])
+        length = np.linalg.norm(normals, axis=1)
+        normals = np.where(
+            (length > 1e-9)[:, None], normals / np.maximum(length, 1e-9)[:, None], self.face_normals[faces]
+        )
+        return np.asarray(np.linalg.norm(points - closest, axis=1), dtype=np.float64), normals
 
 
 def prepare_model(vertices: ArrayLike, triangles: ArrayLike) -> PreparedModel:
@@ -89,6 +104,11 @@ def prepare_model(vertices: ArrayLike, triangles: ArrayLike) -> PreparedModel:
     normals = cross / doubled_area[:, None]
     areas = doubled_area / 2.0
     face_centres = points[faces].mean(axis=1)
+    vertex_normals = np.zeros_like(points)
+    for corner in range(3):
+        np.add.at(vertex_normals, faces[:, corner], cross)  # |cross| = 2 x area: area-weighted
+    length = np.linalg.norm(vertex_normals, axis=1)
+    vertex_normals /= np.where(length > 0, length, 1.0)[:, None]
     centroid = (areas @ face_centres) / areas.sum()
 
     used = np.unique(faces)
@@ -106,6 +126,7 @@ def prepare_model(vertices: ArrayLike, triangles: ArrayLike) -> PreparedModel:
         vertices=_frozen(points),
         triangles=_frozen(faces),
         face_normals=_frozen(normals),
+        vertex_normals=_frozen(vertex_normals),
         face_areas=_frozen(areas),
         centroid=_frozen(centroid),
         diameter_mm=scale,
@@ -139,6 +160,16 @@ def distance_stats(distances: ArrayLike) -> dict[str, float]:
         "max": float(d.max()),
         "min": float(d.min()),
     }
+
+
+def _barycentric(points: FloatArray, corners: FloatArray) -> FloatArray:
+    """Barycentric coordinates (N, 3) of points lying on triangles with the given corners (N, 3, 3)."""
+    e1, e2, d = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], points - corners[:, 0]
+    d11, d12, d22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    d1, d2 = (d * e1).sum(1), (d * e2).sum(1)
+    det = np.maximum(d11 * d22 - d12 * d12, 1e-300)
+    v, w = (d22 * d1 - d12 * d2) / det, (d11 * d2 - d12 * d1) / det
+    return np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, 1.0)
 
 
 def _corners(points: FloatArray) -> FloatArray:

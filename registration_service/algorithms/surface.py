@@ -2,14 +2,23 @@
 
 The pose T (reference frame -> model RAS) minimises, in χ² units,
 
-    F(T) = Σ_i 2ρ(r_i; c) / σ_s²  +  Σ_j |T m_j − p_j|² / σ_l²
+    F(T) = Σ_i 2ρ(r_i; c) / σ_s²  +  Σ_j (T m_j − p_j)ᵀ W_j (T m_j − p_j)
 
 where r_i = n_i · (T s_i − q_i) is the point-to-plane residual of surface point s_i against the exact closest
 point q_i on the triangle mesh (normal n_i of the triangle q_i lies on), ρ is Tukey's biweight with cut-off
 c = 4.685 · max(1.4826 · median|r|, 2σ_s) (so the kernel follows the residuals while the fit settles and never
-shrinks below a few times the tracker noise), σ_s = tracker noise / √3 (per-axis) and σ_l = landmark error / √3. Keeping the
-landmarks in the objective, weighted by their localisation error, is what stops a few surface points from
-sliding the bone along itself. Each iteration solves the 6x6 normal equations for ξ = (ω, v) applied about the
+shrinks below a few times the tracker noise) and σ_s = tracker noise / √3 (per-axis). Keeping the landmarks in the
+objective, weighted by their localisation error, is what stops a few surface points from sliding the bone along
+itself.
+
+A landmark is touched with the stylus on the bone, so its error lies along the surface: the surgeon misplaces
+the tip along the bone by about the landmark error LE, while across the surface it is off only by the tracker
+noise. A landmark planned on the model surface (within ``landmark_surface_tolerance_mm``) therefore enters twice:
+as a surface point s_i like the others (same noise, same robust kernel), and as a paired point whose weight
+W_j = (I − n_j n_jᵀ) / σ_t² + n_j n_jᵀ / σ_l² has σ_t = LE / √2 per tangential axis (RMS LE in the tangent plane
+at the planned point p_j, smooth normal n_j) and keeps the isotropic σ_l = LE / √3 along the normal, so a
+landmark whose surface term the kernel rejects still holds its normal to the landmark error. A landmark planned
+off the surface (a divot, a screw head) keeps W_j = I / σ_l². Each iteration solves the 6x6 normal equations for ξ = (ω, v) applied about the
 model centre c₀: x' = exp(ω)(x − c₀) + c₀ + v. Several starts (the initial pose and rotations of it about the
 landmark centroid) run in one batched query per iteration; the lowest F wins, and near-equal objectives at
 distinct poses are reported as ambiguous. The covariance of the estimate, (JᵀWJ)⁻¹ with W from the noise
@@ -20,7 +29,8 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -64,6 +74,10 @@ class SurfaceOptions:
     landmark_fail_factor: float = 3.0  # failed if a landmark residual exceeds this x the landmark error
     landmark_warn_factor: float = 2.0
     ambiguity_mm: float = 1.0  # poses further apart than this (worst over the model) count as distinct
+    landmarks_on_surface: bool = True  # landmarks are touched on the bone: also use them as surface points
+    landmark_surface_tolerance_mm: float = (
+        1.0  # a planned landmark this close to the model lies on its surface
+    )
     max_condition: float = 1e6  # failed when the scaled information matrix is this ill-conditioned
 
 
@@ -93,6 +107,9 @@ class SurfaceResult:
     )  # of (ω rad, v mm) about the centre
     objective: float = 0.0  # F at the solution, χ² units
     starts: int = 1
+    landmarks_on_surface: tuple[bool, ...] = ()  # which landmarks also served as surface points
+    # (L,) exact distance of each landmark to the model after the fit; NaN where not used as a surface point
+    landmark_surface_distance_mm: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
 def register_surface(
@@ -148,50 +165,52 @@ def register_surface(
     initialised = time.perf_counter()
 
     sigma_s = noise / np.sqrt(3.0)
-    sigma_l = landmark_error / np.sqrt(3.0)
+    on_surface, whitening = _landmark_whitening(model, planned, landmark_error, opts)
+    surface_count = surface.shape[0]
+    points = np.vstack([surface, measured[on_surface]])  # landmarks on the bone are surface points too
     centre = np.asarray(model.centroid, dtype=np.float64)
     pivot = planned.mean(axis=0) if has_landmarks else apply(start, surface).mean(axis=0)
     probes = _probe_points(model, planned)
 
-    rotations, translations = _starts(start, pivot, ())
-    solver = _Solver(
-        model,
-        surface,
-        measured,
-        planned,
-        centre,
-        sigma_s,
-        sigma_l,
-        opts.robust,
-        opts.kernel_floor_sigmas * sigma_s,
-    )
-    rotations, translations, iterations, converged = solver.run(rotations, translations, opts, probes)
-    final = solver.evaluate(rotations, translations, solver.cached)
-    if opts.restarts == "always" or (
-        opts.restarts == "auto" and solver.suspicious(final, bool(converged[0]), landmark_error, opts)
-    ):
-        # Guard against a local minimum: restart from the initial pose turned about the landmark centroid,
-        # and keep the lowest objective (the first fit stays a candidate).
-        more_rotations, more_translations = _starts(start, pivot, opts.start_rotations_deg)
-        more_rotations, more_translations, more_iterations, more_converged = solver.run(
-            more_rotations[1:], more_translations[1:], opts, probes
+    search = partial(_search, model, measured, planned, pivot, centre, sigma_s, landmark_error, opts, probes)
+    rotations, translations, converged, iterations, solver, final = search(start[None], points, whitening)
+    contacts = _contact_check(solver, final, surface_count, opts.robust)
+    if contacts is not None:
+        # The landmarks do not lie on the bone as the surface points do (χ² test at 99.9%): fit them as 3D
+        # points only, as if they were planned off the surface, from the pose just found and from the start.
+        warnings.append(
+            f"landmarks are {contacts:.2f} mm RMS off the bone surface after the fit, more than the "
+            f"{noise:g} mm tracker noise explains: used as 3D points only (not touched on the bone, or the "
+            "model differs from the bone there)"
         )
-        rotations = np.concatenate([rotations, more_rotations])
-        translations = np.concatenate([translations, more_translations])
-        converged = np.concatenate([converged, more_converged])
+        on_surface[:] = False
+        whitening = _landmark_whitening(
+            model, planned, landmark_error, replace(opts, landmarks_on_surface=False)
+        )[1]
+        points = surface
+        found = homogeneous(*(x[int(np.argmin(final["objective"]))] for x in (rotations, translations)))
+        more_iterations = iterations
+        rotations, translations, converged, iterations, solver, final = search(
+            np.stack([found, start]), points, whitening
+        )
         iterations += more_iterations
-        final = solver.evaluate(rotations, translations)
     iterated = time.perf_counter()
 
     objectives = final["objective"]
     best = int(np.argmin(objectives))
     matrix = homogeneous(rotations[best], translations[best])
-    distances = final["distance"][best]
+    all_distances = final["distance"][best]
     cut = final["cut"][best]
-    inliers = np.abs(final["residual"][best]) < cut if opts.robust else np.ones(surface.shape[0], dtype=bool)
+    all_inliers = (
+        np.abs(final["residual"][best]) < cut if opts.robust else np.ones(points.shape[0], dtype=bool)
+    )
+    distances, inliers = all_distances[:surface_count], all_inliers[:surface_count]
     outliers = tuple(int(i) for i in np.flatnonzero(~inliers))
+    contact_distance = np.full(measured.shape[0], np.nan)
+    contact_distance[on_surface] = all_distances[surface_count:]
+    contact_rejected = np.flatnonzero(on_surface)[~all_inliers[surface_count:]]
 
-    information = solver.information(final["jacobian"][best], inliers)
+    information = solver.information(final["jacobian"][best], all_inliers)
     condition = _scaled_condition(information, model.diameter_mm)
     try:
         covariance = np.asarray(np.linalg.inv(information), dtype=np.float64)
@@ -218,10 +237,15 @@ def register_surface(
     landmark_residuals = (
         np.linalg.norm(apply(matrix, measured) - planned, axis=1) if has_landmarks else np.zeros(0)
     )
+    for j in contact_rejected:
+        warnings.append(
+            f"landmark {j + 1} is {contact_distance[j]:.2f} mm off the bone surface after the fit: "
+            "not touched on the bone, or its planned point is off the model"
+        )
     status = _gate(
         opts,
         warnings,
-        surface_count=surface.shape[0],
+        surface_count=surface_count,
         outliers=outliers,
         inlier_distances=distances[inliers],
         sigma_s=sigma_s,
@@ -270,6 +294,8 @@ def register_surface(
         covariance=covariance,
         objective=float(objectives[best]),
         starts=len(objectives),
+        landmarks_on_surface=tuple(bool(x) for x in on_surface),
+        landmark_surface_distance_mm=contact_distance,
     )
 
 
@@ -282,9 +308,9 @@ class _Solver:
         surface: FloatArray,
         measured: FloatArray,
         planned: FloatArray,
+        whitening: FloatArray,
         centre: FloatArray,
         sigma_s: float,
-        sigma_l: float,
         robust: bool,
         scale_floor: float,
     ) -> None:
@@ -292,9 +318,9 @@ class _Solver:
         self.surface = surface
         self.measured = measured
         self.planned = planned
+        self.whitening = whitening  # (L, 3, 3) S_j with S_jᵀ S_j = W_j
         self.centre = centre
         self.w_s = 1.0 / sigma_s**2
-        self.w_l = 1.0 / sigma_l**2
         self.sigma_s = sigma_s
         self.robust = robust
         self.scale_floor = scale_floor
@@ -336,8 +362,9 @@ class _Solver:
 
     def _landmark_terms(
         self, rotations: FloatArray, translations: FloatArray
-    ) -> tuple[FloatArray, FloatArray] | None:
-        """Landmark errors (K, 3L) and their Jacobians (K, 3L, 6), rows ordered landmark by landmark."""
+    ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """Whitened landmark errors S_j (T m_j − p_j) (K, 3L), their Jacobians (K, 3L, 6), rows ordered
+        landmark by landmark, and the plain errors (K, L, 3)."""
         if self.measured.shape[0] == 0:
             return None
         mapped = np.matmul(self.measured, rotations.transpose(0, 2, 1)) + translations[:, None, :]
@@ -345,7 +372,10 @@ class _Solver:
         jacobian = np.empty((count, landmarks, 3, 6))
         jacobian[..., :3] = -skew(mapped - self.centre)
         jacobian[..., 3:] = np.eye(3)
-        return (mapped - self.planned).reshape(count, -1), jacobian.reshape(count, -1, 6)
+        error = mapped - self.planned
+        whitened = np.einsum("lij,klj->kli", self.whitening, error).reshape(count, -1)
+        whitened_jacobian = np.einsum("lij,kljb->klib", self.whitening, jacobian).reshape(count, -1, 6)
+        return whitened, whitened_jacobian, error
 
     def _weights(self, residual: FloatArray, cut: FloatArray) -> FloatArray:
         if not self.robust:
@@ -386,11 +416,11 @@ class _Solver:
             objective = self.w_s * self._surface_cost(residual, cut[:, None]).sum(axis=1)
             landmarks = self._landmark_terms(rotations[active], translations[active])
             if landmarks is not None:
-                error, ljac = landmarks
+                error, ljac, _ = landmarks
                 ljac_t = ljac.transpose(0, 2, 1)
-                hessian += self.w_l * np.matmul(ljac_t, ljac)
-                gradient += self.w_l * np.matmul(ljac_t, error[..., None])[..., 0]
-                objective += self.w_l * (error**2).sum(axis=1)
+                hessian += np.matmul(ljac_t, ljac)
+                gradient += np.matmul(ljac_t, error[..., None])[..., 0]
+                objective += (error**2).sum(axis=1)
             step = -_solve(hessian, gradient)
 
             worse = objective > last_objective[active] + 1e-9 * np.abs(objective)
@@ -443,16 +473,14 @@ class _Solver:
         dof = int(inliers.sum()) - 6
         landmarks = self._landmark_terms(final["rotations"], final["translations"])
         if landmarks is not None:
-            error = landmarks[0][0].reshape(-1, 3)
-            chi2 += self.w_l * float((error**2).sum())
-            dof += error.size
-            if np.sqrt((error**2).sum(axis=1)).max() > opts.landmark_warn_factor * landmark_error:
+            whitened, _, error = landmarks
+            chi2 += float((whitened[0] ** 2).sum())
+            dof += whitened.shape[1]
+            if np.sqrt((error[0] ** 2).sum(axis=1)).max() > opts.landmark_warn_factor * landmark_error:
                 return True
         if not converged or dof < 1:
             return True
-        # Wilson-Hilferty approximation of the χ² quantile (z = 3.09 for 99.9%).
-        quantile = dof * (1.0 - 2.0 / (9.0 * dof) + 3.09 * np.sqrt(2.0 / (9.0 * dof))) ** 3
-        return chi2 > quantile
+        return chi2 > _chi2_quantile(dof)
 
     def _surface_cost(self, residual: FloatArray, cut: FloatArray | float) -> FloatArray:
         """2ρ(r) per point: Tukey's biweight (r² near zero, c²/3 beyond the cut-off), or r² when not robust."""
@@ -471,13 +499,13 @@ class _Solver:
         objective = self.w_s * self._surface_cost(residual, common_cut).sum(axis=1)
         landmarks = self._landmark_terms(rotations, translations)
         if landmarks is not None:
-            objective = objective + self.w_l * (landmarks[0] ** 2).sum(axis=1)
+            objective = objective + (landmarks[0] ** 2).sum(axis=1)
         terms["objective"] = objective
         terms["rotations"], terms["translations"] = rotations[:1], translations[:1]
         return terms
 
     def information(self, jacobian: FloatArray, inliers: NDArray[np.bool_]) -> FloatArray:
-        """JᵀWJ at the solution: inlier surface points at σ_s, landmarks at σ_l."""
+        """JᵀWJ at the solution: inlier surface points at σ_s, landmarks with their weights W_j."""
         used = jacobian[inliers]
         information = self.w_s * used.T @ used
         if self.measured.shape[0]:
@@ -485,8 +513,105 @@ class _Solver:
             ljac = np.empty((mapped.shape[0], 3, 6))
             ljac[..., :3] = -skew(mapped - self.centre)
             ljac[..., 3:] = np.eye(3)
-            information = information + self.w_l * np.einsum("lia,lib->ab", ljac, ljac)
+            ljac = np.einsum("lij,ljb->lib", self.whitening, ljac)
+            information = information + np.einsum("lia,lib->ab", ljac, ljac)
         return np.asarray(information, dtype=np.float64)
+
+
+def _search(
+    model: PreparedModel,
+    measured: FloatArray,
+    planned: FloatArray,
+    pivot: FloatArray,
+    centre: FloatArray,
+    sigma_s: float,
+    landmark_error: float,
+    opts: SurfaceOptions,
+    probes: FloatArray,
+    initial: FloatArray,
+    points: FloatArray,
+    whitening: FloatArray,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], int, _Solver, dict[str, Any]]:
+    """Gauss-Newton from the initial poses (K, 4, 4); restarts about the landmark centroid, turning the first
+    of them, when the fit looks wrong. Returns every candidate's pose, convergence, the total iterations, the
+    solver and its final terms."""
+    solver = _Solver(
+        model,
+        points,
+        measured,
+        planned,
+        whitening,
+        centre,
+        sigma_s,
+        opts.robust,
+        opts.kernel_floor_sigmas * sigma_s,
+    )
+    rotations, translations = initial[:, :3, :3].copy(), initial[:, :3, 3].copy()
+    rotations, translations, iterations, converged = solver.run(rotations, translations, opts, probes)
+    final = solver.evaluate(rotations, translations, solver.cached)
+    if opts.restarts == "always" or (
+        opts.restarts == "auto" and solver.suspicious(final, bool(converged[0]), landmark_error, opts)
+    ):
+        # Guard against a local minimum: restart from the initial pose turned about the landmark centroid,
+        # and keep the lowest objective (the first fit stays a candidate).
+        more_rotations, more_translations = _starts(initial[0], pivot, opts.start_rotations_deg)
+        more_rotations, more_translations, more_iterations, more_converged = solver.run(
+            more_rotations[1:], more_translations[1:], opts, probes
+        )
+        rotations = np.concatenate([rotations, more_rotations])
+        translations = np.concatenate([translations, more_translations])
+        converged = np.concatenate([converged, more_converged])
+        iterations += more_iterations
+        final = solver.evaluate(rotations, translations)
+    return rotations, translations, converged, iterations, solver, final
+
+
+def _contact_check(solver: _Solver, final: dict[str, Any], surface_count: int, robust: bool) -> float | None:
+    """RMS distance (mm) of the landmark surface contacts when they disagree with the rest of the data, else None.
+
+    The fit absorbs part of an inconsistent contact (the bone slides to touch it), so the contacts' residuals r_c
+    are judged against their own covariance σ_s² (I − H_cc), H_cc = J_c (JᵀWJ)⁻¹ J_cᵀ / σ_s² the contacts' block
+    of the hat matrix: rᵀ V⁻¹ r is then χ² with one degree per contact — the drop in the objective their removal
+    would bring (Cook & Weisberg, Residuals and Influence in Regression, 1982, §2.2) — tested at 99.9%.
+    """
+    best = int(np.argmin(final["objective"]))
+    residual, jacobian = final["residual"][best], final["jacobian"][best]
+    inliers = np.abs(residual) < final["cut"][best] if robust else np.ones(residual.shape, dtype=bool)
+    contacts = surface_count + np.flatnonzero(inliers[surface_count:])
+    if contacts.size == 0:
+        return None
+    information = solver.information(jacobian, inliers)
+    rows = jacobian[contacts]
+    hat = solver.w_s * rows @ np.linalg.pinv(information) @ rows.T
+    covariance = (np.eye(contacts.size) - hat) / solver.w_s
+    r = residual[contacts]
+    statistic = float(r @ np.linalg.pinv(covariance) @ r)
+    return float(np.sqrt(np.mean(r**2))) if statistic > _chi2_quantile(contacts.size) else None
+
+
+def _chi2_quantile(dof: int, z: float = 3.09) -> float:
+    """Wilson-Hilferty approximation of the χ² quantile (z = 3.09: 99.9%)."""
+    return float(dof * (1.0 - 2.0 / (9.0 * dof) + z * np.sqrt(2.0 / (9.0 * dof))) ** 3)
+
+
+def _landmark_whitening(
+    model: PreparedModel, planned: FloatArray, landmark_error: float, opts: SurfaceOptions
+) -> tuple[NDArray[np.bool_], FloatArray]:
+    """Which planned landmarks lie on the model surface, and S_j (L, 3, 3) with S_jᵀ S_j = W_j (module doc)."""
+    count = planned.shape[0]
+    isotropic = np.sqrt(3.0) / landmark_error  # 1 / σ_l
+    whitening = np.tile(np.eye(3) * isotropic, (count, 1, 1))
+    on_surface = np.zeros(count, dtype=bool)
+    if count == 0 or not opts.landmarks_on_surface:
+        return on_surface, whitening
+    distance, normals = model.smooth_normals(planned)
+    on_surface = distance <= opts.landmark_surface_tolerance_mm
+    along_normal = normals[:, :, None] * normals[:, None, :]
+    tangential = np.sqrt(2.0) / landmark_error  # 1 / σ_t
+    # (I − nnᵀ) and nnᵀ are complementary projectors, so this S squares to W_j.
+    on_bone = tangential * (np.eye(3) - along_normal) + isotropic * along_normal
+    whitening[on_surface] = on_bone[on_surface]
+    return on_surface, whitening
 
 
 def _solve(hessian: FloatArray, gradient: FloatArray) -> FloatArray:

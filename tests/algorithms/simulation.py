@@ -75,13 +75,23 @@ def make_case(
     landmark_error_mm: float = 1.5,
     patch_centre: FloatArray | None = None,
     patch_radius: float = 45.0,
+    landmarks_on_bone: bool = True,
 ) -> Case:
+    """Landmarks on the bone are misplaced along the surface (RMS ``landmark_error_mm``), then tracker noise is
+    added; ``landmarks_on_bone=False`` draws the error isotropically in 3D (not touched on the bone)."""
     true = random_pose(rng)
     centre = LANDMARKS[0] if patch_centre is None else patch_centre
     points, normals = surface_sample(model, rng, count, centre, patch_radius)
     noisy = points + rng.normal(scale=noise_mm / np.sqrt(3), size=points.shape)
     planned, _ = model.closest_points(LANDMARKS)
-    touched = planned + rng.normal(scale=landmark_error_mm / np.sqrt(3), size=planned.shape)
+    if landmarks_on_bone:
+        _, normals_at = model.smooth_normals(planned)
+        offset = rng.normal(scale=landmark_error_mm / np.sqrt(2), size=planned.shape)
+        offset -= (offset * normals_at).sum(axis=1, keepdims=True) * normals_at
+        touched = model.closest_points(planned + offset)[0]
+    else:
+        touched = planned + rng.normal(scale=landmark_error_mm / np.sqrt(3), size=planned.shape)
+    touched += rng.normal(scale=noise_mm / np.sqrt(3), size=planned.shape)
     return Case(true, to_frame(true, noisy), normals, to_frame(true, touched), planned)
 
 

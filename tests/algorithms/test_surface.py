@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -169,18 +168,6 @@ def test_error_table_and_residuals_are_exact_distances(femur: PreparedModel) -> 
         result.status = "ok"  # type: ignore[misc]
 
 
-def test_warm_registration_is_fast(femur: PreparedModel) -> None:
-    rng = np.random.default_rng(19)
-    cases = [make_case(femur, rng, count=10) for _ in range(15)]
-    _register(femur, cases[0])
-    times = []
-    for case in cases:
-        started = time.perf_counter()
-        _register(femur, case)
-        times.append(time.perf_counter() - started)
-    assert np.median(times) < 0.02  # generous for a shared CI machine; the benchmark measures the real figure
-
-
 @pytest.mark.parametrize(
     ("change", "message"),
     [
@@ -248,3 +235,56 @@ def test_restarts_option_is_checked(femur: PreparedModel) -> None:
     case = make_case(femur, rng, count=10)
     with pytest.raises(RegistrationInputError, match="restarts must be"):
         _register(femur, case, restarts="sometimes")
+
+
+def test_landmarks_touched_on_the_bone_also_serve_as_surface_points(femur: PreparedModel) -> None:
+    rng = np.random.default_rng(30)
+    with_contacts, points_only = [], []
+    for _ in range(30):
+        case = make_case(femur, rng, count=10)
+        result = _register(femur, case)
+        assert result.landmarks_on_surface == (True, True, True, True)
+        assert np.all(result.landmark_surface_distance_mm < 1.0)
+        assert not any("RMS off the bone surface" in w for w in result.warnings)
+        without = _register(femur, case, landmarks_on_surface=False)
+        assert without.landmarks_on_surface == (False,) * 4
+        assert np.isnan(without.landmark_surface_distance_mm).all()
+        with_contacts.append(target_error(femur, result.matrix, case.true, femur.vertices).mean())
+        points_only.append(target_error(femur, without.matrix, case.true, femur.vertices).mean())
+    # Each landmark's position across the bone is known to the tracker noise, not to the landmark error.
+    assert np.median(with_contacts) < 0.85 * np.median(points_only)
+
+
+def test_landmarks_off_the_bone_are_detected_and_fitted_as_3d_points(femur: PreparedModel) -> None:
+    rng = np.random.default_rng(31)
+    refitted, points_only, warned = [], [], 0
+    for _ in range(20):
+        case = make_case(femur, rng, count=10, landmark_error_mm=3.0, landmarks_on_bone=False)
+        result = _register(femur, case, landmark_error_mm=3.0)
+        # Either all contacts are judged off the bone, or the kernel rejects the worst contacts one by one.
+        warned += any("off the bone surface" in w for w in result.warnings)
+        if not any("RMS off the bone surface" in w for w in result.warnings):
+            continue
+        assert result.landmarks_on_surface == (False,) * 4
+        assert np.isnan(result.landmark_surface_distance_mm).all()
+        without = _register(femur, case, landmark_error_mm=3.0, landmarks_on_surface=False)
+        refitted.append(target_error(femur, result.matrix, case.true, femur.vertices).mean())
+        points_only.append(target_error(femur, without.matrix, case.true, femur.vertices).mean())
+    assert warned >= 18 and len(refitted) >= 8
+    # The refit is the 3D-points fit (from two starts, so it can only end in the same or a lower minimum).
+    assert np.mean(refitted) <= 1.1 * np.mean(points_only)
+
+
+def test_a_landmark_planned_off_the_model_is_a_3d_point_only(femur: PreparedModel) -> None:
+    rng = np.random.default_rng(32)
+    case = make_case(femur, rng, count=20)
+    _, normals = femur.smooth_normals(case.landmarks_planned)
+    planned = case.landmarks_planned.copy()
+    planned[2] += 5.0 * normals[2]  # a divot on a bone screw head, 5 mm proud of the bone
+    measured = case.landmarks_measured.copy()
+    measured[2] = to_frame(case.true, planned[2:3])[0]
+    result = register_surface(femur, case.surface, measured, planned)
+    assert result.landmarks_on_surface == (True, True, False, True)
+    assert np.isnan(result.landmark_surface_distance_mm[2])
+    assert result.status == "ok"
+    assert target_error(femur, result.matrix, case.true, femur.vertices).max() < 1.5

@@ -10,6 +10,7 @@ import vtk
 from scipy.spatial.transform import Rotation
 
 import registration_service
+from registration_service.algorithms import prepare_model
 from registration_service.io.mesh import TriangleMesh, load_mesh
 from registration_service.io.points import write_markups_json
 
@@ -95,9 +96,13 @@ def make_case(
     to_ref = np.linalg.inv(truth)
     planned_ras = spread_landmarks(mesh.vertices, 6)
     labels = [f"L{i + 1}" for i in range(len(planned_ras))]
-    measured_ref = apply(
-        to_ref, planned_ras + rng.normal(0, landmark_noise_mm / np.sqrt(3), planned_ras.shape)
-    )
+    # touched on the bone: misplaced along the surface by the landmark error, plus the tracker noise
+    bone = prepare_model(mesh.vertices, mesh.triangles)
+    _, normals = bone.smooth_normals(planned_ras)
+    offset = rng.normal(0, landmark_noise_mm / np.sqrt(2), planned_ras.shape)
+    offset -= (offset * normals).sum(axis=1, keepdims=True) * normals
+    touched = bone.closest_points(planned_ras + offset)[0]
+    measured_ref = apply(to_ref, touched + rng.normal(0, 0.25 / np.sqrt(3), planned_ras.shape))
     surface_ras = sample_surface(mesh, surface_count, rng)
     surface_ref = apply(to_ref, surface_ras + rng.normal(0, 0.25 / np.sqrt(3), surface_ras.shape))
     model = folder / "femur_lps.stl"

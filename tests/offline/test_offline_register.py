@@ -57,6 +57,9 @@ def test_register_recovers_known_transform_and_writes_everything(
     assert set(sr["surface_distance_mm"]) == {"mean", "std", "rms", "max", "min"}
     assert len(sr["residuals_mm"]) == 150 and sr["converged"] is True
     assert len(report["landmark_registration"]["residuals_mm"]) == 6
+    # the planned landmarks are model vertices, so each also served as a surface point
+    assert sr["landmarks_on_surface"] == [True] * 6
+    assert all(d is not None and d < 1.0 for d in sr["landmark_surface_distance_mm"])
     assert report["landmark_registration"]["labels"] == [f"L{i}" for i in range(1, 7)]
     for key in ("model_preparation", "landmark_registration", "surface_registration"):
         assert report["timing_ms"][key] > 0
@@ -81,6 +84,15 @@ def test_register_recovers_known_transform_and_writes_everything(
     assert sum(line.startswith("surface,") for line in csv_text) == 150
     assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "surface distance" in printed and "status: ok" in printed
+
+
+def test_landmarks_off_surface_option(case: Case) -> None:
+    out = case.folder / "report.json"
+    assert run([*base_args(case, out), "--surface", str(case.surface), "--landmarks-off-surface"]) == 0
+    sr = json.loads(out.read_text())["surface_registration"]
+    assert sr["landmarks_on_surface"] == [False] * 6
+    assert sr["landmark_surface_distance_mm"] == [None] * 6
+    assert sr["status"] == "ok"
 
 
 def test_landmarks_only_mrk_json_measured_and_fcsv_planned(case: Case) -> None:

@@ -22,6 +22,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 TRE_SAMPLE_SIZE = 256  # vertices kept for worst-case expected TRE over the model
+NORMALS_CACHE_SIZE = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,6 +40,8 @@ class PreparedModel:
     removed_faces: int  # degenerate (zero-area) faces dropped at preparation
     bounding_box_corners: FloatArray  # (8, 3)
     _scene: Any = field(repr=False)
+    # smooth_normals of recent point sets (the planned landmarks, asked again by every registration of a session)
+    _normals_cache: dict[bytes, tuple[FloatArray, FloatArray]] = field(default_factory=dict, repr=False)
 
     @property
     def face_count(self) -> int:
@@ -57,6 +60,10 @@ class PreparedModel:
         """Distance of each point to the mesh (N,) and the mesh's smooth normal at its closest point (N, 3):
         the vertex normals interpolated with the barycentric coordinates of the closest point (Phong), so a
         point on an edge or a vertex gets a well-defined normal."""
+        key = np.ascontiguousarray(points, dtype=np.float64).tobytes()
+        cached = self._normals_cache.get(key)
+        if cached is not None:
+            return cached
         closest, faces = self.closest_points(points)
         corners = self.vertices[self.triangles[faces]]
         weights = _barycentric(closest, corners)
@@ -65,7 +72,11 @@ class PreparedModel:
         normals = np.where(
             (length > 1e-9)[:, None], normals / np.maximum(length, 1e-9)[:, None], self.face_normals[faces]
         )
-        return np.asarray(np.linalg.norm(points - closest, axis=1), dtype=np.float64), normals
+        answer = (_frozen(np.linalg.norm(points - closest, axis=1)), _frozen(normals))
+        if len(self._normals_cache) >= NORMALS_CACHE_SIZE:
+            self._normals_cache.clear()
+        self._normals_cache[key] = answer
+        return answer
 
 
 def prepare_model(vertices: ArrayLike, triangles: ArrayLike) -> PreparedModel:

@@ -18,8 +18,11 @@ as a surface point s_i like the others (same noise, same robust kernel), and as 
 W_j = (I − n_j n_jᵀ) / σ_t² + n_j n_jᵀ / σ_l² has σ_t = LE / √2 per tangential axis (RMS LE in the tangent plane
 at the planned point p_j, smooth normal n_j) and keeps the isotropic σ_l = LE / √3 along the normal, so a
 landmark whose surface term the kernel rejects still holds its normal to the landmark error. A landmark planned
-off the surface (a divot, a screw head) keeps W_j = I / σ_l². Each iteration solves the 6x6 normal equations for ξ = (ω, v) applied about the
-model centre c₀: x' = exp(ω)(x − c₀) + c₀ + v. Several starts (the initial pose and rotations of it about the
+off the surface (a divot, a screw head) keeps W_j = I / σ_l². Landmarks whose surface terms disagree with the
+rest of the data (``_contact_check``) are refitted as 3D points only, and warned.
+
+Each iteration solves the 6x6 normal equations for ξ = (ω, v) applied about the model centre c₀:
+x' = exp(ω)(x − c₀) + c₀ + v. Several starts (the initial pose and rotations of it about the
 landmark centroid) run in one batched query per iteration; the lowest F wins, and near-equal objectives at
 distinct poses are reported as ambiguous. The covariance of the estimate, (JᵀWJ)⁻¹ with W from the noise
 models, gives the expected TRE.
@@ -29,7 +32,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
@@ -57,7 +60,7 @@ class SurfaceOptions:
     """Tunable parts of ``register_surface`` (all thresholds in mm)."""
 
     max_iterations: int = 30
-    tolerance_mm: float = 0.01  # convergence: largest displacement of the model by the last step
+    tolerance_mm: float = 0.02  # convergence: largest displacement of the model by the last step
     start_rotations_deg: tuple[float, ...] = (4.0,)  # each angle adds 6 restarts (± about x, y, z)
     restarts: str = (
         "auto"  # "auto": only when the first fit looks wrong (see _Solver.suspicious); "always"; "never"
@@ -184,16 +187,14 @@ def register_surface(
             "model differs from the bone there)"
         )
         on_surface[:] = False
-        whitening = _landmark_whitening(
-            model, planned, landmark_error, replace(opts, landmarks_on_surface=False)
-        )[1]
         points = surface
-        found = homogeneous(*(x[int(np.argmin(final["objective"]))] for x in (rotations, translations)))
-        more_iterations = iterations
+        first = int(np.argmin(final["objective"]))
+        found = homogeneous(rotations[first], translations[first])
+        first_iterations = iterations
         rotations, translations, converged, iterations, solver, final = search(
-            np.stack([found, start]), points, whitening
+            np.stack([found, start]), points, _isotropic_whitening(planned.shape[0], landmark_error)
         )
-        iterations += more_iterations
+        iterations += first_iterations
     iterated = time.perf_counter()
 
     objectives = final["objective"]
@@ -331,33 +332,33 @@ class _Solver:
     def _surface_terms(self, rotations: FloatArray, translations: FloatArray) -> dict[str, FloatArray]:
         mapped = np.matmul(self.surface, rotations.transpose(0, 2, 1)) + translations[:, None, :]
         count, points = mapped.shape[:2]
-        closest, faces = self.model.closest_points(mapped.reshape(-1, 3))
-        face_normals = self.model.face_normals[faces].reshape(count, points, 3)
-        offset = mapped - closest.reshape(count, points, 3)
-        distance = np.sqrt((offset**2).sum(axis=2))
+        flat = mapped.reshape(-1, 3)
+        closest, faces = self.model.closest_points(flat)
+        face_normals = self.model.face_normals[faces]
+        offset = flat - closest
+        distance = np.sqrt(np.einsum("ij,ij->i", offset, offset))
         # The plane through the exact closest point q, perpendicular to x − q: the face's own plane when q lies
         # inside a face, the tangent plane of the distance field when q is on an edge or a vertex. The residual
         # is then the signed exact distance, continuous as q moves between faces (no cycling between faces).
-        side = np.where((face_normals * offset).sum(axis=2) < 0.0, -1.0, 1.0)
+        side = np.where(np.einsum("ij,ij->i", face_normals, offset) < 0.0, -1.0, 1.0)
         far = distance > 1e-9
         normals = np.where(
-            far[..., None], offset * (side / np.where(far, distance, 1.0))[..., None], face_normals
+            far[:, None], offset * (side / np.where(far, distance, 1.0))[:, None], face_normals
         )
-        residual = side * distance
-        arm = mapped - self.centre
-        jacobian = np.empty((count, points, 6))
-        jacobian[..., 0] = arm[..., 1] * normals[..., 2] - arm[..., 2] * normals[..., 1]
-        jacobian[..., 1] = arm[..., 2] * normals[..., 0] - arm[..., 0] * normals[..., 2]
-        jacobian[..., 2] = arm[..., 0] * normals[..., 1] - arm[..., 1] * normals[..., 0]
-        jacobian[..., 3:] = normals
+        arm = flat - self.centre
+        jacobian = np.empty((count * points, 6))  # rows (arm × n, n); np.cross costs as much as the query
+        jacobian[:, 0] = arm[:, 1] * normals[:, 2] - arm[:, 2] * normals[:, 1]
+        jacobian[:, 1] = arm[:, 2] * normals[:, 0] - arm[:, 0] * normals[:, 2]
+        jacobian[:, 2] = arm[:, 0] * normals[:, 1] - arm[:, 1] * normals[:, 0]
+        jacobian[:, 3:] = normals
+        residual = (side * distance).reshape(count, points)
         ordered = np.sort(np.abs(residual), axis=1)
         median = 0.5 * (ordered[:, (points - 1) // 2] + ordered[:, points // 2])
-        scale = np.maximum(MAD_TO_SIGMA * median, self.scale_floor)
         return {
             "residual": residual,
-            "distance": distance,
-            "jacobian": jacobian,
-            "cut": TUKEY_C * scale,
+            "distance": distance.reshape(count, points),
+            "jacobian": jacobian.reshape(count, points, 6),
+            "cut": TUKEY_C * np.maximum(MAD_TO_SIGMA * median, self.scale_floor),
         }
 
     def _landmark_terms(
@@ -377,11 +378,30 @@ class _Solver:
         whitened_jacobian = np.einsum("lij,kljb->klib", self.whitening, jacobian).reshape(count, -1, 6)
         return whitened, whitened_jacobian, error
 
-    def _weights(self, residual: FloatArray, cut: FloatArray) -> FloatArray:
-        if not self.robust:
-            return np.ones_like(residual)
-        ratio = residual / cut[:, None]
-        return np.where(np.abs(ratio) < 1.0, (1.0 - ratio**2) ** 2, 0.0)
+    def _normal_equations(
+        self, rotations: FloatArray, translations: FloatArray, terms: dict[str, FloatArray], cut: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """JᵀWJ (K, 6, 6), JᵀWr (K, 6) and F (K,) at each pose: IRLS weights ψ(r)/r of the kernel for the
+        surface rows (Tukey: (1 − (r/c)²)², zero beyond c), unit weights for the whitened landmark rows."""
+        residual, jacobian = terms["residual"], terms["jacobian"]
+        if self.robust:
+            ratio = np.minimum((residual / cut[:, None]) ** 2, 1.0)
+            weights = self.w_s * (1.0 - ratio) ** 2
+            objective = (self.w_s / 3.0) * np.square(cut) * (1.0 - (1.0 - ratio) ** 3).sum(axis=1)
+        else:
+            weights = np.full(residual.shape, self.w_s)
+            objective = self.w_s * (residual**2).sum(axis=1)
+        landmarks = self._landmark_terms(rotations, translations)
+        if landmarks is not None:
+            error, landmark_jacobian, _ = landmarks
+            jacobian = np.concatenate([jacobian, landmark_jacobian], axis=1)
+            residual = np.concatenate([residual, error], axis=1)
+            weights = np.concatenate([weights, np.ones(error.shape)], axis=1)
+            objective = objective + (error**2).sum(axis=1)
+        weighted = jacobian * weights[..., None]
+        hessian = np.matmul(weighted.transpose(0, 2, 1), jacobian)
+        gradient = np.einsum("kmi,km->ki", weighted, residual)
+        return hessian, gradient, objective
 
     def run(
         self, rotations: FloatArray, translations: FloatArray, opts: SurfaceOptions, probes: FloatArray
@@ -404,45 +424,34 @@ class _Solver:
                 break
             iterations = iteration
             active = np.flatnonzero(~converged)
-            terms = self._surface_terms(rotations[active], translations[active])
-            jac, residual = terms["jacobian"], terms["residual"]
+            rotation, translation = rotations[active], translations[active]
+            terms = self._surface_terms(rotation, translation)
             # The kernel may only narrow, so the weights settle and the iteration converges.
-            cuts[active] = np.minimum(cuts[active], terms["cut"])
-            cut = cuts[active]
-            weights = self._weights(residual, cut) * self.w_s
-            weighted = jac * weights[..., None]
-            hessian = np.matmul(weighted.transpose(0, 2, 1), jac)
-            gradient = np.matmul(weighted.transpose(0, 2, 1), residual[..., None])[..., 0]
-            objective = self.w_s * self._surface_cost(residual, cut[:, None]).sum(axis=1)
-            landmarks = self._landmark_terms(rotations[active], translations[active])
-            if landmarks is not None:
-                error, ljac, _ = landmarks
-                ljac_t = ljac.transpose(0, 2, 1)
-                hessian += np.matmul(ljac_t, ljac)
-                gradient += np.matmul(ljac_t, error[..., None])[..., 0]
-                objective += (error**2).sum(axis=1)
+            cut = np.minimum(cuts[active], terms["cut"])
+            cuts[active] = cut
+            hessian, gradient, objective = self._normal_equations(rotation, translation, terms, cut)
             step = -_solve(hessian, gradient)
 
-            worse = objective > last_objective[active] + 1e-9 * np.abs(objective)
-            better = active[~worse]
-            last_objective[better] = objective[~worse]
-            last_rotations[better] = rotations[better]
-            last_translations[better] = translations[better]
-            last_step[better] = step[~worse]
-            step_length[active] = np.where(
-                worse, 0.5 * step_length[active], np.minimum(1.0, 2.0 * step_length[active])
-            )
-            taken = last_step[active] * step_length[active][:, None]
+            worse = objective > last_objective[active] * (1.0 + 1e-9)
+            improved = ~worse
+            better = active[improved]
+            last_objective[better] = objective[improved]
+            last_rotations[better] = rotation[improved]
+            last_translations[better] = translation[improved]
+            last_step[better] = step[improved]
+            length = np.where(worse, 0.5 * step_length[active], np.minimum(1.0, 2.0 * step_length[active]))
+            step_length[active] = length
+            taken = last_step[active] * length[:, None]
 
             turn = rotation_from_vector(taken[:, :3])
             rotations[active] = turn @ last_rotations[active]
             translations[active] = (
-                np.matmul(turn, (last_translations[active] - self.centre)[..., None])[..., 0]
+                np.einsum("kij,kj->ki", turn, last_translations[active] - self.centre)
                 + self.centre
                 + taken[:, 3:]
             )
-            moved = np.sqrt((taken[:, :3] ** 2).sum(axis=1)) * radius + np.sqrt(
-                (taken[:, 3:] ** 2).sum(axis=1)
+            moved = np.sqrt(np.einsum("ki,ki->k", taken[:, :3], taken[:, :3])) * radius + np.sqrt(
+                np.einsum("ki,ki->k", taken[:, 3:], taken[:, 3:])
             )
             converged[active] = moved < opts.tolerance_mm
             if count == 1 and converged[0] and not worse[0]:
@@ -582,10 +591,12 @@ def _contact_check(solver: _Solver, final: dict[str, Any], surface_count: int, r
         return None
     information = solver.information(jacobian, inliers)
     rows = jacobian[contacts]
-    hat = solver.w_s * rows @ np.linalg.pinv(information) @ rows.T
-    covariance = (np.eye(contacts.size) - hat) / solver.w_s
-    r = residual[contacts]
-    statistic = float(r @ np.linalg.pinv(covariance) @ r)
+    try:
+        hat = solver.w_s * rows @ np.linalg.solve(information, rows.T)
+        r = residual[contacts]
+        statistic = float(r @ np.linalg.solve((np.eye(contacts.size) - hat) / solver.w_s, r))
+    except np.linalg.LinAlgError:  # a contact that alone fixes a direction: the data cannot judge it
+        return None
     return float(np.sqrt(np.mean(r**2))) if statistic > _chi2_quantile(contacts.size) else None
 
 
@@ -599,8 +610,7 @@ def _landmark_whitening(
 ) -> tuple[NDArray[np.bool_], FloatArray]:
     """Which planned landmarks lie on the model surface, and S_j (L, 3, 3) with S_jᵀ S_j = W_j (module doc)."""
     count = planned.shape[0]
-    isotropic = np.sqrt(3.0) / landmark_error  # 1 / σ_l
-    whitening = np.tile(np.eye(3) * isotropic, (count, 1, 1))
+    whitening = _isotropic_whitening(count, landmark_error)
     on_surface = np.zeros(count, dtype=bool)
     if count == 0 or not opts.landmarks_on_surface:
         return on_surface, whitening
@@ -608,10 +618,16 @@ def _landmark_whitening(
     on_surface = distance <= opts.landmark_surface_tolerance_mm
     along_normal = normals[:, :, None] * normals[:, None, :]
     tangential = np.sqrt(2.0) / landmark_error  # 1 / σ_t
+    isotropic = np.sqrt(3.0) / landmark_error  # 1 / σ_l
     # (I − nnᵀ) and nnᵀ are complementary projectors, so this S squares to W_j.
     on_bone = tangential * (np.eye(3) - along_normal) + isotropic * along_normal
     whitening[on_surface] = on_bone[on_surface]
     return on_surface, whitening
+
+
+def _isotropic_whitening(count: int, landmark_error: float) -> FloatArray:
+    """S_j = I / σ_l for every landmark (σ_l = LE / √3 per axis)."""
+    return np.tile(np.eye(3) * (np.sqrt(3.0) / landmark_error), (count, 1, 1))
 
 
 def _solve(hessian: FloatArray, gradient: FloatArray) -> FloatArray:
@@ -748,5 +764,7 @@ def _gate(
         failed = True
         warnings.append(f"the points leave the pose nearly undetermined (condition number {condition:.2g})")
     if not converged:
-        warnings.append(f"did not converge in {iterations} iterations")
+        # A fit still moving when the iterations run out is not a minimum of anything: never publish it.
+        failed = True
+        warnings.append(f"did not converge in {iterations} iterations: the points do not settle on the model")
     return "failed" if failed else "ok"

@@ -109,7 +109,7 @@ def test_smooth_normals_follow_a_sphere() -> None:
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     on_surface = model.closest_points(20.0 * directions)[0]
     points = np.vstack([on_surface, model.vertices[:50]])  # points inside faces, and the mesh's own vertices
-    distance, normals = model.smooth_normals(points + 2.0 * directions[:1] * 0)  # on the surface
+    distance, normals = model.smooth_normals(points)
     radial = points / np.linalg.norm(points, axis=1, keepdims=True)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
     assert np.degrees(np.arccos(np.clip((normals * radial).sum(axis=1), -1, 1))).max() < 4.0

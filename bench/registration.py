@@ -29,7 +29,7 @@ from registration_service.algorithms import (
 )
 
 from .registration_sim import PATCH_RADIUS_MM, TRACKER_NOISE_MM, Protocol, load_ct_model
-from .registration_slicer import model_polydata, slicerigt_register
+from .registration_slicer import model_polydata, slicerigt_apply, slicerigt_register
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
@@ -132,9 +132,9 @@ def run() -> str:
             ours_3d.cpu_ms.append(cpu)
             ours_3d.errors.append(protocol.target_errors(as_points_only.matrix, trial.true_matrix))
 
-            matrix, took, cpu = _timed(
+            (matrix, _), took, cpu = _timed(
                 partial(
-                    slicerigt_register,
+                    slicerigt_apply,
                     polydata,
                     trial.surface_measured,
                     trial.landmarks_measured,
@@ -311,7 +311,8 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
         "Registration times are wall clock per call with the model already prepared, the median over trials of "
         f"the fastest of {TIMING_REPEATS} identical runs (the 2-core machine is shared with other work; CPU ms is "
         "the process CPU time of the same runs, less sensitive to that load); "
-        "SlicerIGT's include building its vtkCellLocator, which it does on every run. Speed-up = ratio of the "
-        "medians in the same scenario.",
+        "SlicerIGT's are what its Apply buttons run: the landmark transform, ICP (which builds its vtkCellLocator "
+        "on every run) and the mean distance the module then reports (a second vtkCellLocator), as ours include our "
+        "error table. Speed-up = ratio of the medians in the same scenario.",
     ]
     return "\n".join(out)

@@ -3,10 +3,14 @@
 Fiducial Registration Wizard: vtkLandmarkTransform (RigidBody) from the measured to the planned landmarks.
 Fiducials-to-Model Registration: the landmark-aligned surface points as vertices, vtkIterativeClosestPointTransform
 onto the model polydata with MaximumNumberOfIterations = 100 and VTK defaults otherwise (a vtkCellLocator built
-on every run, no mean-distance check, RMS mode, no centroid matching); the two results composed.
+on every run, no mean-distance check, RMS mode, no centroid matching); the two results composed. Its Apply button
+then shows the mean distance of the points to the model (``ComputeMeanDistance``: a second vtkCellLocator with one
+cell per bucket, then FindClosestPoint per point); ``slicerigt_apply`` is the whole of that.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import vtk
@@ -71,3 +75,26 @@ def slicerigt_register(
     icp.Modified()
     icp.Update()
     return _matrix(icp) @ landmark
+
+
+def mean_distance(model: vtk.vtkPolyData, points: FloatArray) -> float:
+    """SlicerIGT's ComputeMeanDistance: mean distance of the (registered) points to the model's cells."""
+    locator = vtk.vtkCellLocator()
+    locator.SetDataSet(model)
+    locator.SetNumberOfCellsPerBucket(1)
+    locator.BuildLocator()
+    closest = [0.0, 0.0, 0.0]
+    cell, sub, squared = vtk.reference(0), vtk.reference(0), vtk.reference(0.0)
+    total = 0.0
+    for point in points:
+        locator.FindClosestPoint([float(x) for x in point], closest, cell, sub, squared)
+        total += math.sqrt(float(squared))
+    return total / len(points)
+
+
+def slicerigt_apply(
+    model: vtk.vtkPolyData, surface: FloatArray, measured: FloatArray, planned: FloatArray
+) -> tuple[FloatArray, float]:
+    """What the modules' Apply buttons run: the registration, then the mean distance it reports."""
+    matrix = slicerigt_register(model, surface, measured, planned)
+    return matrix, mean_distance(model, surface @ matrix[:3, :3].T + matrix[:3, 3])

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from offline_case import Case, make_case
+
+from .offline_case import Case, make_case
 
 
 @pytest.fixture

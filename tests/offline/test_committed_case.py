@@ -6,12 +6,13 @@ import json
 from pathlib import Path
 
 import numpy as np
-from offline_case import FEMUR
 from scipy.spatial.transform import Rotation
 
 from registration_service.io.points import load_points
 from registration_service.io.transforms import read_itk_transform
 from registration_service.offline import main
+
+from .offline_case import FEMUR
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "femur_case"
 

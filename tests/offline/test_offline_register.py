@@ -11,12 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
-from offline_case import FLIP, Case, apply, make_case, write_csv
 from scipy.spatial.transform import Rotation
 
 from registration_service.io.points import write_markups_json
 from registration_service.io.transforms import read_itk_transform, write_itk_transform
 from registration_service.offline import build_parser, run_register
+
+from .offline_case import FLIP, Case, apply, make_case, write_csv
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -238,7 +239,7 @@ def test_console_script_runs_a_case(tmp_path: Path) -> None:
 
 
 def test_undeclared_model_space_default_and_option(case: Case) -> None:
-    from offline_case import FEMUR
+    from .offline_case import FEMUR
 
     out = case.folder / "r.json"
     argv = [*base_args(case, out), "--surface", str(case.surface)]

@@ -10,7 +10,6 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 import pytest
-from offline_case import Case, apply, sample_surface
 
 from registration_service.algorithms import prepare_model, register_paired_points, register_surface
 from registration_service.report import (
@@ -24,6 +23,8 @@ from registration_service.report import (
     write_report,
 )
 from registration_service.residual_plot import write_residual_png
+
+from .offline_case import Case, apply, sample_surface
 
 CONTRACT_KEYS = {
     "landmark_registration",

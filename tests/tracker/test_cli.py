@@ -10,7 +10,8 @@ from importlib.metadata import version
 from pathlib import Path
 
 import pytest
-from conftest import SIM_CONFIG, VENV_BIN, _free_port, stop_process, wait_for_port
+
+from .helpers import SIM_CONFIG, VENV_BIN, _free_port, stop_process, wait_for_port
 
 pytestmark = pytest.mark.timeout(60)
 EXE = str(VENV_BIN / "tracker-server")
@@ -102,7 +103,7 @@ def test_sim_url_spawns_and_stops_the_simulator(igtl_peers: Path) -> None:
 
 
 def test_plus_xml_config_streams_its_transform_names(igtl_peers: Path) -> None:
-    from conftest import SimProcess, TrackerServerProcess
+    from .helpers import SimProcess, TrackerServerProcess
 
     sim = SimProcess(rate_hz=20)
     try:

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SIM_CONFIG, SimProcess, TrackerServerProcess, _free_port, stop_process
 
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import Message, TransformBody, encode_message, transform_message
 from protocols.igtl.commands import build_command_message, parse_command_reply
+
+from .helpers import SIM_CONFIG, SimProcess, TrackerServerProcess, _free_port, stop_process
 
 pytestmark = pytest.mark.timeout(60)
 

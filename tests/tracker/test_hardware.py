@@ -6,11 +6,12 @@ import os
 import threading
 
 import pytest
-from conftest import ROOT
 
 from tracker_server.config import load_config, with_overrides
 from tracker_server.session import NdiSession, TrackerFrame
 from tracker_server.transport import open_transport
+
+from .helpers import ROOT
 
 pytestmark = [
     pytest.mark.hardware,

@@ -12,13 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ScriptedNdiPeer
 
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import Message, TransformBody
 from protocols.igtl.commands import build_command_message, parse_command_reply
 from tracker_server.config import TrackerConfig, config_from_mapping
 from tracker_server.server import TrackerServer
+
+from .helpers import ScriptedNdiPeer
 
 pytestmark = pytest.mark.timeout(30)
 

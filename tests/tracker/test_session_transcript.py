@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ScriptedNdiPeer
 
 from tracker_server.config import TrackerConfig, config_from_mapping, parse_device_url
 from tracker_server.repository import ToolStatus
 from tracker_server.session import NdiSession, TrackerFrame, parse_phsr, tool_status
+
+from .helpers import ScriptedNdiPeer
 
 
 def _config(rom_dir: Path, url: str, reply: str = "BX") -> TrackerConfig:

@@ -43,8 +43,9 @@ SCENARIOS = [  # (name, landmark error mm, surface points, outlier fraction, how
     ("LE 1.5 mm, 10 points, 10% outliers", 1.5, 10, 0.1, "on-bone"),
     ("LE 1.5 mm, 30 points", 1.5, 30, 0.0, "on-bone"),
     ("LE 1.5 mm, 100 points", 1.5, 100, 0.0, "on-bone"),
-    # Not a target: landmarks NOT on the bone (isotropic 3D error), to show what the on-bone model costs then.
+    # Not targets: landmarks NOT on the bone (isotropic 3D error), to show what the on-bone model costs then.
     ("LE 1.5 mm, 10 points, landmarks off the bone", 1.5, 10, 0.0, "off-bone"),
+    ("LE 3 mm, 10 points, landmarks off the bone", 3.0, 10, 0.0, "off-bone"),
 ]
 
 
@@ -193,8 +194,8 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
         f"CT model: the bundled femur loop-subdivided twice ({faces} faces). Per trial: a random true pose; 4 planned "
         "landmarks (farthest-point spread over the bone, cap excluded) touched with the stylus on the bone: the tip "
         "misplaced along the bone (Gaussian in the tangent plane, RMS = the landmark error, LE, then onto the "
-        f"surface) plus {TRACKER_NOISE_MM} mm RMS tracker noise (the last scenario draws LE isotropically in 3D "
-        "instead, landmarks not touched on the bone); surface points uniform on an "
+        f"surface) plus {TRACKER_NOISE_MM} mm RMS tracker noise (the last two scenarios draw LE isotropically in 3D "
+        "instead: landmarks not touched on the bone); surface points uniform on an "
         f"exposed patch (bone within {PATCH_RADIUS_MM:g} mm of the greater trochanter's lateral point) with "
         f"{TRACKER_NOISE_MM} mm RMS noise; outliers lifted 3-10 mm off the bone along the normal. TRE at 51 held-out "
         f"targets (50 spread over the bone surface + the centre of the bone). {TRIALS} trials per scenario, seed "

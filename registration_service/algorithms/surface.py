@@ -177,24 +177,23 @@ def register_surface(
 
     search = partial(_search, model, measured, planned, pivot, centre, sigma_s, landmark_error, opts, probes)
     rotations, translations, converged, iterations, solver, final = search(start[None], points, whitening)
-    contacts = _contact_check(solver, final, surface_count, opts.robust)
-    if contacts is not None:
-        # The landmarks do not lie on the bone as the surface points do (χ² test at 99.9%): fit them as 3D
-        # points only, as if they were planned off the surface, from the pose just found and from the start.
+    total_iterations = iterations
+    finding = _contact_check(solver, final, np.flatnonzero(on_surface), surface_count, noise, opts.robust)
+    if finding is not None:
+        # The landmarks do not lie on the bone as the surface points do: fit them as 3D points only, as if they
+        # were planned off the surface, from the pose just found and from the start.
         warnings.append(
-            f"landmarks are {contacts:.2f} mm RMS off the bone surface after the fit, more than the "
-            f"{noise:g} mm tracker noise explains: used as 3D points only (not touched on the bone, or the "
-            "model differs from the bone there)"
+            f"{finding}: landmarks used as 3D points only (not touched on the bone, or the model differs from "
+            "the bone there)"
         )
         on_surface[:] = False
         points = surface
         first = int(np.argmin(final["objective"]))
         found = homogeneous(rotations[first], translations[first])
-        first_iterations = iterations
         rotations, translations, converged, iterations, solver, final = search(
             np.stack([found, start]), points, _isotropic_whitening(planned.shape[0], landmark_error)
         )
-        iterations += first_iterations
+        total_iterations += iterations
     iterated = time.perf_counter()
 
     objectives = final["objective"]
@@ -209,7 +208,6 @@ def register_surface(
     outliers = tuple(int(i) for i in np.flatnonzero(~inliers))
     contact_distance = np.full(measured.shape[0], np.nan)
     contact_distance[on_surface] = all_distances[surface_count:]
-    contact_rejected = np.flatnonzero(on_surface)[~all_inliers[surface_count:]]
 
     information = solver.information(final["jacobian"][best], all_inliers)
     condition = _scaled_condition(information, model.diameter_mm)
@@ -238,11 +236,6 @@ def register_surface(
     landmark_residuals = (
         np.linalg.norm(apply(matrix, measured) - planned, axis=1) if has_landmarks else np.zeros(0)
     )
-    for j in contact_rejected:
-        warnings.append(
-            f"landmark {j + 1} is {contact_distance[j]:.2f} mm off the bone surface after the fit: "
-            "not touched on the bone, or its planned point is off the model"
-        )
     status = _gate(
         opts,
         warnings,
@@ -257,7 +250,6 @@ def register_surface(
         ambiguous=ambiguous,
         condition=condition,
         converged=bool(converged[best]),
-        iterations=iterations,
     )
     finished = time.perf_counter()
     timing = {
@@ -269,14 +261,14 @@ def register_surface(
     log.debug(
         "surface registration: %d points, %d iterations, status %s, expected TRE %.2f mm, %.1f ms",
         surface.shape[0],
-        iterations,
+        total_iterations,
         status,
         expected_centre,
         timing["total"],
     )
     return SurfaceResult(
         matrix=matrix,
-        iterations=iterations,
+        iterations=total_iterations,
         converged=bool(converged[best]),
         surface_distance_mm=distance_stats(distances),
         residuals_mm=distances,
@@ -575,20 +567,36 @@ def _search(
     return rotations, translations, converged, iterations, solver, final
 
 
-def _contact_check(solver: _Solver, final: dict[str, Any], surface_count: int, robust: bool) -> float | None:
-    """RMS distance (mm) of the landmark surface contacts when they disagree with the rest of the data, else None.
+def _contact_check(
+    solver: _Solver,
+    final: dict[str, Any],
+    landmarks: NDArray[np.intp],
+    surface_count: int,
+    noise_mm: float,
+    robust: bool,
+) -> str | None:
+    """Why the landmark surface contacts (rows ``surface_count`` on, for ``landmarks``) disagree with the rest
+    of the data at the best pose, or None when they agree.
 
-    The fit absorbs part of an inconsistent contact (the bone slides to touch it), so the contacts' residuals r_c
-    are judged against their own covariance σ_s² (I − H_cc), H_cc = J_c (JᵀWJ)⁻¹ J_cᵀ / σ_s² the contacts' block
-    of the hat matrix: rᵀ V⁻¹ r is then χ² with one degree per contact — the drop in the objective their removal
-    would bring (Cook & Weisberg, Residuals and Influence in Regression, 1982, §2.2) — tested at 99.9%.
+    A contact beyond the kernel's cut-off is off the bone by itself. The others are tested together: the fit
+    absorbs part of an inconsistent contact (the bone slides to touch it), so their residuals r_c are judged
+    against their own covariance V = σ_s² (I − H_cc), H_cc = J_c (JᵀWJ)⁻¹ J_cᵀ / σ_s² the contacts' block of the
+    hat matrix; r_cᵀ V⁻¹ r_c is then χ² with one degree per contact, the drop in the objective their removal
+    would bring (Cook & Weisberg, Residuals and Influence in Regression, 1982, §2.2), tested at 99.9%.
     """
+    if landmarks.size == 0:
+        return None
     best = int(np.argmin(final["objective"]))
     residual, jacobian = final["residual"][best], final["jacobian"][best]
     inliers = np.abs(residual) < final["cut"][best] if robust else np.ones(residual.shape, dtype=bool)
-    contacts = surface_count + np.flatnonzero(inliers[surface_count:])
-    if contacts.size == 0:
-        return None
+    rejected = ~inliers[surface_count:]
+    if rejected.any():
+        shown = ", ".join(
+            f"{j + 1} ({abs(r):.2f} mm)"
+            for j, r in zip(landmarks[rejected], residual[surface_count:][rejected], strict=True)
+        )
+        return f"landmark(s) {shown} off the bone surface after the fit, beyond the kernel's cut-off"
+    contacts = np.arange(surface_count, residual.size)
     information = solver.information(jacobian, inliers)
     rows = jacobian[contacts]
     try:
@@ -597,7 +605,12 @@ def _contact_check(solver: _Solver, final: dict[str, Any], surface_count: int, r
         statistic = float(r @ np.linalg.solve((np.eye(contacts.size) - hat) / solver.w_s, r))
     except np.linalg.LinAlgError:  # a contact that alone fixes a direction: the data cannot judge it
         return None
-    return float(np.sqrt(np.mean(r**2))) if statistic > _chi2_quantile(contacts.size) else None
+    if statistic <= _chi2_quantile(contacts.size):
+        return None
+    return (
+        f"landmarks are {np.sqrt(np.mean(r**2)):.2f} mm RMS off the bone surface after the fit, more than the "
+        f"{noise_mm:g} mm tracker noise explains"
+    )
 
 
 def _chi2_quantile(dof: int, z: float = 3.09) -> float:
@@ -715,7 +728,6 @@ def _gate(
     ambiguous: bool,
     condition: float,
     converged: bool,
-    iterations: int,
 ) -> str:
     """Apply the quality gates; append a warning for each finding; return "ok" or "failed"."""
     failed = ambiguous
@@ -766,5 +778,7 @@ def _gate(
     if not converged:
         # A fit still moving when the iterations run out is not a minimum of anything: never publish it.
         failed = True
-        warnings.append(f"did not converge in {iterations} iterations: the points do not settle on the model")
+        warnings.append(
+            f"did not converge in {opts.max_iterations} iterations: the points do not settle on the model"
+        )
     return "failed" if failed else "ok"

@@ -257,22 +257,45 @@ def test_landmarks_touched_on_the_bone_also_serve_as_surface_points(femur: Prepa
 
 def test_landmarks_off_the_bone_are_detected_and_fitted_as_3d_points(femur: PreparedModel) -> None:
     rng = np.random.default_rng(31)
-    refitted, points_only, warned = [], [], 0
+    refitted, points_only = [], []
     for _ in range(20):
         case = make_case(femur, rng, count=10, landmark_error_mm=3.0, landmarks_on_bone=False)
         result = _register(femur, case, landmark_error_mm=3.0)
-        # Either all contacts are judged off the bone, or the kernel rejects the worst contacts one by one.
-        warned += any("off the bone surface" in w for w in result.warnings)
-        if not any("RMS off the bone surface" in w for w in result.warnings):
+        if not any("landmarks used as 3D points only" in w for w in result.warnings):
+            assert result.landmarks_on_surface == (True,) * 4  # judged on the bone: every contact kept
             continue
         assert result.landmarks_on_surface == (False,) * 4
         assert np.isnan(result.landmark_surface_distance_mm).all()
         without = _register(femur, case, landmark_error_mm=3.0, landmarks_on_surface=False)
         refitted.append(target_error(femur, result.matrix, case.true, femur.vertices).mean())
         points_only.append(target_error(femur, without.matrix, case.true, femur.vertices).mean())
-    assert warned >= 18 and len(refitted) >= 8
+    assert len(refitted) >= 18
     # The refit is the 3D-points fit (from two starts, so it can only end in the same or a lower minimum).
     assert np.mean(refitted) <= 1.1 * np.mean(points_only)
+
+
+def test_landmarks_lifted_off_the_bone_are_refitted_as_3d_points(femur: PreparedModel) -> None:
+    rng = np.random.default_rng(33)
+    case = make_case(femur, rng, count=10)
+    _, normals = femur.smooth_normals(case.landmarks_planned)
+    lifted = case.landmarks_planned + 3.0 * normals  # every landmark touched 3 mm above the bone
+    measured = to_frame(case.true, lifted)
+    result = register_surface(femur, case.surface, measured, case.landmarks_planned)
+    assert any("beyond the kernel's cut-off" in w for w in result.warnings), result.warnings
+    assert result.landmarks_on_surface == (False,) * 4
+    points_only = register_surface(
+        femur, case.surface, measured, case.landmarks_planned, landmarks_on_surface=False
+    )
+    assert target_error(femur, result.matrix, points_only.matrix, femur.vertices).max() < 0.05
+
+
+def test_a_fit_that_does_not_converge_fails(femur: PreparedModel) -> None:
+    rng = np.random.default_rng(34)
+    case = make_case(femur, rng, count=10)
+    result = _register(femur, case, max_iterations=1)
+    assert not result.converged
+    assert result.status == "failed"
+    assert any("did not converge in 1 iterations" in w for w in result.warnings)
 
 
 def test_a_landmark_planned_off_the_model_is_a_3d_point_only(femur: PreparedModel) -> None:

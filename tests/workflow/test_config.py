@@ -36,6 +36,13 @@ def test_empty_file_gives_defaults(tmp_path: Path) -> None:
     assert config.collection.min_frames == 10
     assert config.tip_calibration is None
     assert config.model_file == BUNDLED_FEMUR
+    assert config.registration.landmarks_on_surface is True
+
+
+def test_landmarks_off_the_surface_can_be_configured(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("registration: {landmarks_on_surface: false}\n")
+    assert load_config(path).registration.landmarks_on_surface is False
 
 
 @pytest.mark.parametrize(
@@ -53,6 +60,7 @@ def test_empty_file_gives_defaults(tmp_path: Path) -> None:
         ("tip_calibration: {matrix: [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}", "tip_calibration.matrix"),
         ("model: does-not-exist.stl", "model"),
         ("registration: {max_iterations: 0}", "registration.max_iterations"),
+        ("registration: {landmarks_on_surface: 1}", "registration.landmarks_on_surface"),
         ("[1, 2]", "<root>"),
         ("a: [", "--config"),
     ],

@@ -66,6 +66,10 @@ async def test_full_workflow_recovers_ground_truth(
     result = await run(workflow, "RegisterSurface", MaxIterations=50)
     assert result.ok, result.message
     assert "surface distance" in result.metadata["ErrorTable"]
+    assert workflow.state.surface_result is not None
+    assert workflow.state.surface_result["landmarks_on_surface"] == [True] * len(
+        planned
+    )  # touched on the bone
     matrix = workflow.state.reference_to_ras
     assert matrix is not None
     mapped = (
@@ -82,6 +86,11 @@ async def test_full_workflow_recovers_ground_truth(
     else:
         assert workflow.state.surface_result is not None
         assert workflow.state.surface_result["options"]["robust"] is False
+
+    points_only = await run(workflow, "RegisterSurface", LandmarksOnSurface="false")
+    assert points_only.ok, points_only.message
+    assert workflow.state.surface_result["options"]["landmarks_on_surface"] is False
+    assert workflow.state.surface_result["landmarks_on_surface"] == [False] * len(planned)
 
     report_reply = await run(workflow, "GetReport")
     report = json.loads(report_reply.message)

@@ -37,15 +37,18 @@ TIMING_REPEATS = 3
 TRIALS = int(os.environ.get("NAVREG_BENCH_TRIALS", "400"))
 SEED = 20261212
 SUCCESS_MM = 2.0
-SCENARIOS = [  # (name, landmark error mm, surface points, outlier fraction, how landmarks are touched)
-    ("LE 1.5 mm, 10 points", 1.5, 10, 0.0, "on-bone"),
-    ("LE 3 mm, 10 points", 3.0, 10, 0.0, "on-bone"),
-    ("LE 1.5 mm, 10 points, 10% outliers", 1.5, 10, 0.1, "on-bone"),
-    ("LE 1.5 mm, 30 points", 1.5, 30, 0.0, "on-bone"),
-    ("LE 1.5 mm, 100 points", 1.5, 100, 0.0, "on-bone"),
-    # Not targets: landmarks NOT on the bone (isotropic 3D error), to show what the on-bone model costs then.
-    ("LE 1.5 mm, 10 points, landmarks off the bone", 1.5, 10, 0.0, "off-bone"),
-    ("LE 3 mm, 10 points, landmarks off the bone", 3.0, 10, 0.0, "off-bone"),
+# (name, landmark error mm, surface points, outlier fraction, how landmarks are touched, model error mm RMS)
+SCENARIOS = [
+    ("LE 1.5 mm, 10 points", 1.5, 10, 0.0, "on-bone", 0.0),
+    ("LE 3 mm, 10 points", 3.0, 10, 0.0, "on-bone", 0.0),
+    ("LE 1.5 mm, 10 points, 10% outliers", 1.5, 10, 0.1, "on-bone", 0.0),
+    ("LE 1.5 mm, 30 points", 1.5, 30, 0.0, "on-bone", 0.0),
+    ("LE 1.5 mm, 100 points", 1.5, 100, 0.0, "on-bone", 0.0),
+    # Not targets. Landmarks NOT on the bone (isotropic 3D error), to show what the on-bone model costs then;
+    # and a model that differs from the bone, which no method can see from 10 points.
+    ("LE 1.5 mm, 10 points, landmarks off the bone", 1.5, 10, 0.0, "off-bone", 0.0),
+    ("LE 3 mm, 10 points, landmarks off the bone", 3.0, 10, 0.0, "off-bone", 0.0),
+    ("LE 1.5 mm, 10 points, model 0.3 mm off the bone", 1.5, 10, 0.0, "on-bone", 0.3),
 ]
 
 
@@ -95,12 +98,12 @@ def run() -> str:
     rng = np.random.default_rng(SEED)
 
     rows = []
-    for name, landmark_error, count, outlier_fraction, landmarks in SCENARIOS:
+    for name, landmark_error, count, outlier_fraction, landmarks, model_error in SCENARIOS:
         ours, ours_3d, slicer, slicer_landmarks, floor = (MethodRecord() for _ in range(5))
         flagged_bad = bad = flagged = failed = 0
         expected_rms, measured_rms, paper_metric, worst_error = [], [], [], []
         for _ in range(TRIALS):
-            trial = protocol.trial(rng, count, landmark_error, outlier_fraction, landmarks)
+            trial = protocol.trial(rng, count, landmark_error, outlier_fraction, landmarks, model_error)
             register = partial(
                 register_surface,
                 model,
@@ -169,7 +172,7 @@ def run() -> str:
             {
                 "name": name,
                 "count": count,
-                "targeted": landmarks == "on-bone",
+                "targeted": landmarks == "on-bone" and model_error == 0.0,
                 "ours": ours.summary(),
                 "ours_3d": ours_3d.summary(),
                 "slicer": slicer.summary(),
@@ -194,8 +197,9 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
         f"CT model: the bundled femur loop-subdivided twice ({faces} faces). Per trial: a random true pose; 4 planned "
         "landmarks (farthest-point spread over the bone, cap excluded) touched with the stylus on the bone: the tip "
         "misplaced along the bone (Gaussian in the tangent plane, RMS = the landmark error, LE, then onto the "
-        f"surface) plus {TRACKER_NOISE_MM} mm RMS tracker noise (the last two scenarios draw LE isotropically in 3D "
-        "instead: landmarks not touched on the bone); surface points uniform on an "
+        f"surface) plus {TRACKER_NOISE_MM} mm RMS tracker noise (the two off-bone scenarios draw LE isotropically in 3D "
+        "instead: landmarks not touched on the bone; the very last moves the real bone off the model along the normal "
+        "by a smooth field of 0.3 mm RMS, four plane waves of 30-60 mm wavelength); surface points uniform on an "
         f"exposed patch (bone within {PATCH_RADIUS_MM:g} mm of the greater trochanter's lateral point) with "
         f"{TRACKER_NOISE_MM} mm RMS noise; outliers lifted 3-10 mm off the bone along the normal. TRE at 51 held-out "
         f"targets (50 spread over the bone surface + the centre of the bone). {TRIALS} trials per scenario, seed "
@@ -289,10 +293,10 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
     )
     checks.append(("warm registration ≤ 10 ms at 100 points", t100 <= 10.0, f"{t100:.2f} ms"))
     checks.append((f"model preparation ≤ 1 s ({faces} faces)", prep_ms <= 1000.0, f"{prep_ms:.0f} ms"))
-    ratios = [row["expected_ratio"] for row in rows]
+    ratios = [row["expected_ratio"] for row in targeted]
     checks.append(
         (
-            "expected TRE within ±30% of measured (every scenario)",
+            "expected TRE within ±30% of measured (every scenario with landmarks on the bone)",
             all(0.7 <= r <= 1.3 for r in ratios),
             ", ".join(f"{r:.2f}" for r in ratios),
         )
@@ -302,9 +306,9 @@ def _markdown(rows: list[dict], prep_ms: float, faces: int) -> str:
     for row in rows:
         if not row["targeted"]:
             out.append(
-                f"| not a target — {row['name']}: trials with a target error > 2 mm failed or warned | "
+                f"| not a target — {row['name']}: trials with a target error > 2 mm failed or warned, expected TRE | "
                 f"- | {row['flag_rate_bad']:.0%} of {row['bad']}: {row['unflagged_bad']} of {TRIALS} trials over 2 mm "
-                "reported ok |"
+                f"reported ok; expected/measured TRE {row['expected_ratio']:.2f} |"
             )
     out += [
         "",

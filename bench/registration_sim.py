@@ -12,6 +12,7 @@ a millimetre or two inside or above the bone): the model of landmarks that are n
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -154,19 +155,25 @@ class Protocol:
         landmark_error_mm: float,
         outlier_fraction: float = 0.0,
         landmarks: str = "on-bone",
+        model_error_mm: float = 0.0,
     ) -> Trial:
+        """``model_error_mm``: RMS of a smooth difference between the real bone and its model (see bone_error)."""
         rotation = random_rotation(rng)
         translation = rng.normal(scale=100.0, size=3)
         true = np.eye(4)
         true[:3, :3], true[:3, 3] = rotation, translation
         surface, normals = self.sample_surface(rng, n_surface)
+        error = self.bone_error(rng, model_error_mm) if model_error_mm > 0 else None
+        if error is not None:
+            surface = surface + error(surface)[:, None] * normals
         noisy = surface + rng.normal(scale=TRACKER_NOISE_MM / np.sqrt(3), size=surface.shape)
         outliers = rng.choice(n_surface, size=int(round(outlier_fraction * n_surface)), replace=False)
         # An outlier: the stylus was lifted off the bone (soft tissue, air) by 3-10 mm.
         noisy[outliers] += normals[outliers] * rng.uniform(3.0, 10.0, size=(outliers.size, 1))
-        touched = self.touch_landmarks(rng, landmark_error_mm, landmarks) + rng.normal(
-            scale=TRACKER_NOISE_MM / np.sqrt(3), size=self.landmarks.shape
-        )
+        touched = self.touch_landmarks(rng, landmark_error_mm, landmarks)
+        if error is not None:
+            touched = touched + error(touched)[:, None] * self.landmark_normals
+        touched = touched + rng.normal(scale=TRACKER_NOISE_MM / np.sqrt(3), size=self.landmarks.shape)
         to_reference = lambda p: (p - translation) @ rotation  # noqa: E731
         return Trial(
             true_matrix=true,
@@ -176,6 +183,17 @@ class Protocol:
             landmarks_measured=to_reference(touched),
             landmarks_planned=self.landmarks.copy(),
         )
+
+    def bone_error(self, rng: np.random.Generator, rms_mm: float) -> Callable[[FloatArray], FloatArray]:
+        """Where the real bone lies along the model's normal, as a function of model position: four plane waves
+        of 30-60 mm wavelength in random directions, RMS ``rms_mm`` (a segmentation that is off by a smoothly
+        varying amount)."""
+        directions = rng.normal(size=(4, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        waves = directions * (2 * np.pi / rng.uniform(30.0, 60.0, size=(4, 1)))
+        phases = rng.uniform(0.0, 2 * np.pi, size=4)
+        amplitude = rms_mm * np.sqrt(2.0 / 4)  # each sine has RMS 1/√2
+        return lambda x: np.asarray(amplitude * np.sin(x @ waves.T + phases).sum(axis=1), dtype=np.float64)
 
     def target_errors(self, estimated: FloatArray, true: FloatArray) -> FloatArray:
         """Distance at each target between where the estimate and the truth put it (model frame)."""

@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from navdemo.compose import free_local_port
+
 ROOT = Path(__file__).resolve().parent.parent
 PEERS = Path(os.environ.get("IGTL_PEERS", ROOT / ".peers"))
 RECV = PEERS / "igtl_recv_count"
@@ -59,10 +61,17 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT) + (os.pathsep + path if path else "")}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def _start_simulator() -> tuple[subprocess.Popen[str], str]:
+    """vicra-sim on a pty at the benchmark rate, and the pty's path."""
+    sim = subprocess.Popen(
+        _python_module("vicra_sim.cli", "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"),
+        stdout=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        env=_env(),
+    )
+    assert sim.stdout is not None
+    return sim, sim.stdout.readline().strip()
 
 
 def _wait_port(port: int, proc: subprocess.Popen | None = None, timeout_s: float = 15.0) -> None:
@@ -170,16 +179,8 @@ def _latency_run(port: int, lat_dir: Path, tag: str) -> tuple[np.ndarray, list[d
 
 
 def measure_latency(work: Path) -> dict[str, object]:
-    sim = subprocess.Popen(
-        _python_module("vicra_sim.cli", "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"),
-        stdout=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=_env(),
-    )
-    assert sim.stdout is not None
-    pty = sim.stdout.readline().strip()
-    port = _free_port()
+    sim, pty = _start_simulator()
+    port = free_local_port()
     config = _bench_config(work, f"serial://{pty}?baud=115200")
     server = subprocess.Popen(
         _python_module("tracker_server.cli", "--config", str(config), "--port", str(port)),
@@ -207,7 +208,7 @@ def measure_latency(work: Path) -> dict[str, object]:
         _stop(server)
         _stop(sim)
 
-    base_port = _free_port()
+    base_port = free_local_port()
     sender = subprocess.Popen(
         [
             sys.executable,
@@ -271,15 +272,7 @@ def measure_polling(work: Path, seconds: float = 4.0) -> dict[str, float]:
     from tracker_server.session import NdiSession
     from tracker_server.transport import open_transport
 
-    sim = subprocess.Popen(
-        _python_module("vicra_sim.cli", "--pty", "--rate-hz", str(RATE_HZ), "--seed", "1"),
-        stdout=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=_env(),
-    )
-    assert sim.stdout is not None
-    pty = sim.stdout.readline().strip()
+    sim, pty = _start_simulator()
     config = load_config(_bench_config(work, f"serial://{pty}?baud=115200"))
     frames: list[int] = []
     session = NdiSession(config, open_transport(config.device.url), lambda f: frames.append(f.frame))
@@ -385,8 +378,8 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def measure_idle_cpu(work: Path, seconds: float = 5.0) -> float:
-    dead_port = _free_port()
-    port = _free_port()
+    dead_port = free_local_port()
+    port = free_local_port()
     config = _bench_config(work, f"socket://127.0.0.1:{dead_port}")
     server = subprocess.Popen(
         _python_module("tracker_server.cli", "--config", str(config), "--port", str(port)),

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from protocols.igtl import (
     CommandRequest,
@@ -25,15 +25,6 @@ from protocols.igtl.server import ClientConnection, IgtlServer
 pytestmark = pytest.mark.timeout(30)
 
 
-async def _wait_for(condition: Callable[[], bool], timeout: float = 3.0) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while not condition():
-        if loop.time() > deadline:
-            raise TimeoutError("condition not met")
-        await asyncio.sleep(0.01)
-
-
 async def _handler(request: CommandRequest, conn: ClientConnection) -> CommandResult:
     return CommandResult(
         request.name != "Fail", f"did {request.name}", "no" if request.name == "Fail" else ""
@@ -47,13 +38,13 @@ async def test_hello_upgrades_client_to_v2_and_stream_arrives() -> None:
         client = IgtlClient("127.0.0.1", server.port, on_message=received.append)
         async with client:
             await client.wait_connected(2.0)
-            await _wait_for(lambda: bool(server.clients) and server.clients[0].header_version == 2)
+            await wait_until(lambda: bool(server.clients) and server.clients[0].header_version == 2)
             server.broadcast(transform_message("StylusToTracker", np.eye(4), 1.5))
-            await _wait_for(lambda: any(m.type == "TRANSFORM" for m in received))
+            await wait_until(lambda: any(m.type == "TRANSFORM" for m in received))
             transform = next(m for m in received if m.type == "TRANSFORM")
             assert transform.metadata["TransformValid"] == "1"
             await client.send(Message("TRANSFORM", "PointerToRas", TransformBody(np.eye(4))))
-            await _wait_for(lambda: len(seen_on_server) == 1)
+            await wait_until(lambda: len(seen_on_server) == 1)
             assert seen_on_server[0].device_name == "PointerToRas"
 
 
@@ -61,7 +52,7 @@ async def test_no_hello_stays_v1() -> None:
     async with IgtlServer(port=0) as server:  # noqa: SIM117 - the client needs server.port
         async with IgtlClient("127.0.0.1", server.port, send_v2_hello=False) as client:
             await client.wait_connected(2.0)
-            await _wait_for(lambda: bool(server.clients))
+            await wait_until(lambda: bool(server.clients))
             await asyncio.sleep(0.1)
             assert server.clients[0].header_version == 1
 
@@ -112,7 +103,7 @@ async def test_reconnects_with_capped_backoff_after_server_restart() -> None:
     try:
         await client.wait_connected(2.0)
         await server.close()
-        await _wait_for(lambda: not client.connected)
+        await wait_until(lambda: not client.connected)
         await asyncio.sleep(1.0)  # several failed attempts; back-off must be capped, not runaway
         assert 3 <= client.failed_attempts <= 12
         server = IgtlServer(port=port)
@@ -123,7 +114,7 @@ async def test_reconnects_with_capped_backoff_after_server_restart() -> None:
         assert loop.time() - restarted < 1.0  # at most one capped back-off period (0.2 s) plus slack
         assert client.connections == 2
         assert events == ["up", "down", "up"]
-        await _wait_for(lambda: bool(server.clients) and server.clients[0].header_version == 2)
+        await wait_until(lambda: bool(server.clients) and server.clients[0].header_version == 2)
     finally:
         await client.close()
         await server.close()

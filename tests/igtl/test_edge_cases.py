@@ -5,10 +5,10 @@ from __future__ import annotations
 import asyncio
 import os
 import time
-from collections.abc import Callable
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from protocols.igtl import (
     CommandRequest,
@@ -27,15 +27,6 @@ from protocols.igtl.client import IgtlClient
 from protocols.igtl.server import ClientConnection, IgtlServer
 
 pytestmark = pytest.mark.timeout(30)
-
-
-async def _wait_for(condition: Callable[[], bool], timeout: float = 3.0) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while not condition():
-        if loop.time() > deadline:
-            raise TimeoutError("condition not met")
-        await asyncio.sleep(0.01)
 
 
 async def test_bad_handler_results_become_fail_replies() -> None:
@@ -69,7 +60,7 @@ async def test_failing_callbacks_do_not_drop_the_client() -> None:
             await client.wait_connected(2.0)
             await client.send(Message("STRING", "bad", StringBody("x")))
             await client.send(Message("STRING", "good", StringBody("y")))
-            await _wait_for(lambda: seen == ["bad", "good"])
+            await wait_until(lambda: seen == ["bad", "good"])
             assert len(server.clients) == 1 and client.connected
 
 
@@ -83,10 +74,10 @@ async def test_client_callback_errors_are_contained() -> None:
     async with IgtlServer(port=0) as server:  # noqa: SIM117
         async with IgtlClient("127.0.0.1", server.port, on_message=on_message) as client:
             await client.wait_connected(2.0)
-            await _wait_for(lambda: bool(server.clients))
+            await wait_until(lambda: bool(server.clients))
             server.broadcast(transform_message("A", np.eye(4)))
             server.broadcast(transform_message("B", np.eye(4)))
-            await _wait_for(lambda: got[-2:] == ["A", "B"])
+            await wait_until(lambda: got[-2:] == ["A", "B"])
             assert client.connected and client.connections == 1
 
 
@@ -114,7 +105,7 @@ async def test_client_reconnects_when_server_sends_garbage() -> None:
     )
     await client.start()
     try:
-        await _wait_for(lambda: len(accepted) >= 3 and len(downs) >= 2)
+        await wait_until(lambda: len(accepted) >= 3 and len(downs) >= 2)
         assert client.connections >= 3
     finally:
         await client.close()
@@ -129,7 +120,7 @@ async def test_client_idle_timeout_reconnects_from_a_silent_server() -> None:
     try:
         loop = asyncio.get_running_loop()
         start = loop.time()
-        await _wait_for(lambda: len(accepted) >= 2)
+        await wait_until(lambda: len(accepted) >= 2)
         assert loop.time() - start > 0.2
     finally:
         await client.close()
@@ -159,14 +150,14 @@ async def test_connection_churn_leaves_nothing_behind() -> None:
             elif i % 3 == 1:
                 writer.write(encode_message(Message("TRANSFORM", "T", TransformBody(np.eye(4)))))
             writer.close()
-        await _wait_for(lambda: server.clients == [])
+        await wait_until(lambda: server.clients == [])
         server.broadcast(transform_message("A", np.eye(4)))  # nobody there: no error
 
 
 async def test_min_header_version_two_starts_clients_at_v2() -> None:
     async with IgtlServer(port=0, min_header_version=2) as server:
         reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
-        await _wait_for(lambda: bool(server.clients))
+        await wait_until(lambda: bool(server.clients))
         assert server.clients[0].header_version == 2
         server.broadcast(transform_message("A", np.eye(4)))
         data = await asyncio.wait_for(reader.readexactly(58), 2.0)
@@ -180,7 +171,7 @@ async def test_server_close_disconnects_clients_and_rejects_bad_settings() -> No
     with pytest.raises(RuntimeError):
         await server.start()
     reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
-    await _wait_for(lambda: bool(server.clients))
+    await wait_until(lambda: bool(server.clients))
     await server.close()
     assert await asyncio.wait_for(reader.read(), 2.0) == b""
     writer.close()
@@ -215,7 +206,7 @@ async def test_slow_handler_backpressure_does_not_drop_a_busy_client() -> None:
         assert len(server.clients) == 1, "a client whose reading we paused was dropped"
         release.set()
         writer.write(one[500:])
-        await _wait_for(lambda: len(handled) == 2001, timeout=10.0)
+        await wait_until(lambda: len(handled) == 2001, timeout=10.0)
         writer.close()
 
 
@@ -235,7 +226,7 @@ async def test_server_that_drops_mid_message_gets_backed_off_reconnects_without_
     )
     await client.start()
     try:
-        await _wait_for(lambda: len(accepted) >= 2)
+        await wait_until(lambda: len(accepted) >= 2)
         cpu_before = time.process_time()
         await asyncio.sleep(1.5)
         cpu = time.process_time() - cpu_before

@@ -5,13 +5,13 @@ from __future__ import annotations
 import asyncio
 import math
 import re
-import socket
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from navdemo.compose import free_local_port
 from protocols.igtl import (
     Message,
     MessageDecoder,
@@ -29,12 +29,6 @@ from protocols.igtl.client import IgtlClient
 from protocols.igtl.server import IgtlServer
 
 pytestmark = pytest.mark.timeout(30)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 ALL_TYPES = ["TRANSFORM", "POSITION", "POINT", "STRING", "STATUS", "POLYDATA"]
@@ -152,7 +146,7 @@ def _parse_sent(stdout: str) -> list[dict[str, str]]:
 async def _receive_from_cpp_sender(
     igtl_peers: Path, *extra: str, count: int
 ) -> tuple[list[Message], str, IgtlClient]:
-    port = free_port()
+    port = free_local_port()
     proc = await asyncio.create_subprocess_exec(
         str(igtl_peers / "igtl_send"), "127.0.0.1", str(port), "--listen", "--types", ",".join(ALL_TYPES),
         "--count", str(count), "--fps", "0", "--device", "Probe", "--linger-ms", "500", *extra,
@@ -215,7 +209,7 @@ async def test_corrupted_crc_from_cpp_sender_is_dropped_and_counted(igtl_peers: 
 
 async def test_cpp_sender_stream_into_decoder_chunked(igtl_peers: Path) -> None:
     """The library's byte stream fed to our decoder in odd-sized chunks gives the same messages."""
-    port = free_port()
+    port = free_local_port()
     proc = await asyncio.create_subprocess_exec(
         str(igtl_peers / "igtl_send"), "127.0.0.1", str(port), "--listen", "--types", ",".join(ALL_TYPES),
         "--count", "30", "--fps", "0", "--quiet", "--linger-ms", "100",
@@ -265,7 +259,7 @@ def test_pyigtl_client_receives_our_transform_stream(tmp_path: Path) -> None:
 
     import pyigtl
 
-    port = free_port()
+    port = free_local_port()
     root = Path(__file__).resolve().parents[2]
     proc = subprocess.Popen(
         [sys.executable, str(script), str(port)], stdout=subprocess.PIPE, text=True, cwd=root
@@ -291,7 +285,7 @@ def test_pyigtl_client_receives_our_transform_stream(tmp_path: Path) -> None:
 
 async def test_our_client_sends_to_cpp_receiver(igtl_peers: Path) -> None:
     """igtl_recv_count --listen checks what our client sends (the v2 hello first, then pushed data)."""
-    port = free_port()
+    port = free_local_port()
     proc = await asyncio.create_subprocess_exec(
         str(igtl_peers / "igtl_recv_count"), "127.0.0.1", str(port), "5", "--listen",
         stdout=asyncio.subprocess.PIPE,

@@ -6,6 +6,7 @@ import asyncio
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from protocols.igtl import (
     CommandBody,
@@ -34,24 +35,15 @@ def _pose(x: float) -> np.ndarray:
     return m
 
 
-async def _wait_for(condition, timeout: float = 2.0) -> None:  # type: ignore[no-untyped-def]
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while not condition():
-        if loop.time() > deadline:
-            raise TimeoutError("condition not met")
-        await asyncio.sleep(0.01)
-
-
 async def test_broadcast_v1_until_client_speaks_v2(server_factory, connect_peer) -> None:  # type: ignore[no-untyped-def]
     server = await server_factory()
     peer = await connect_peer(server.port)
-    await _wait_for(lambda: len(server.clients) == 1)
+    await wait_until(lambda: len(server.clients) == 1)
     server.broadcast(transform_message("StylusToTracker", _pose(1.0), 1700000000.0))
     first = await peer.receive_until(lambda m: m.type == "TRANSFORM")
     assert first.header_version == 1 and first.metadata == {}
     await peer.send(V2_HELLO)
-    await _wait_for(lambda: server.clients[0].header_version == 2)
+    await wait_until(lambda: server.clients[0].header_version == 2)
     server.broadcast(transform_message("StylusToTracker", _pose(2.0), 1700000000.0))
     second = await peer.receive_until(lambda m: m.type == "TRANSFORM")
     assert second.header_version == 2
@@ -64,7 +56,7 @@ async def test_broadcast_reaches_many_clients_each_at_its_version(server_factory
     server = await server_factory()
     peers = [await connect_peer(server.port) for _ in range(5)]
     await peers[0].send(V2_HELLO)
-    await _wait_for(lambda: len(server.clients) == 5 and any(c.header_version == 2 for c in server.clients))
+    await wait_until(lambda: len(server.clients) == 5 and any(c.header_version == 2 for c in server.clients))
     server.broadcast(transform_message("AVeryLongTransformNameToReference", _pose(5.0), 10.0))
     received = [await p.receive_until(lambda m: m.type == "TRANSFORM") for p in peers]
     assert received[0].header_version == 2
@@ -114,7 +106,7 @@ async def test_on_connect_runs_before_messages_and_on_message_gets_data(server_f
     await peer.send(Message("TRANSFORM", "ToolToTracker", TransformBody(np.eye(4))))
     await peer.send(status_message())  # keep-alive: not passed on
     await peer.send(Message("STRING", "Note", StringBody("x")))
-    await _wait_for(lambda: len(events) >= 3)
+    await wait_until(lambda: len(events) >= 3)
     await asyncio.sleep(0.05)
     assert events == ["connect", "TRANSFORM:ToolToTracker", "STRING:Note"]
     await peer.close()
@@ -223,7 +215,7 @@ async def test_duplicate_ids_answered_once(server_factory, connect_peer) -> None
     for command_id in range(3, 13):
         await peer.send(build_command_message("GetStatus", {}, command_id))
     await peer.send(build_command_message("GetStatus", {}, 1))
-    await _wait_for(lambda: calls[-1] == 1 and len(calls) == 14)
+    await wait_until(lambda: calls[-1] == 1 and len(calls) == 14)
     await peer.close()
 
 
@@ -294,7 +286,7 @@ async def test_broadcast_encodes_once_per_header_version(server_factory, connect
 
     server = await server_factory(keepalive_interval=10.0)
     peers = [await connect_peer(server.port) for _ in range(5)]
-    await _wait_for(lambda: len(server.clients) == 5)
+    await wait_until(lambda: len(server.clients) == 5)
     for client in server.clients[:2]:
         client.header_version = 2
     calls: list[int] = []
@@ -315,7 +307,7 @@ async def test_broadcast_encodes_once_per_header_version(server_factory, connect
 async def test_send_adapts_to_the_client_header_version(server_factory, connect_peer) -> None:  # type: ignore[no-untyped-def]
     server = await server_factory(keepalive_interval=10.0)
     peer = await connect_peer(server.port)
-    await _wait_for(lambda: len(server.clients) == 1)
+    await wait_until(lambda: len(server.clients) == 1)
     conn = server.clients[0]
     conn.send(transform_message("ReferenceToRas", _pose(1.0), header_version=2))
     conn.send_stream(transform_message("StylusToTracker", _pose(2.0), header_version=2))

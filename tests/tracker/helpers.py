@@ -12,6 +12,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from navdemo.compose import free_local_port
 from protocols.ndi.commands import parse_command
 from protocols.ndi.replies import frame_reply
 from protocols.ndi.tracking import HandleStatus, ToolTransform, TrackingReply, encode_bx, encode_tx
@@ -164,12 +165,6 @@ VENV_BIN = ROOT / ".venv" / "bin"
 SIM_CONFIG = ROOT / "configs" / "sim.yaml"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def wait_for_port(port: int, timeout_s: float = 10.0, proc: subprocess.Popen | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -204,7 +199,7 @@ class SimProcess:
         control_port: int | None = None,
         extra: Sequence[str] = (),
     ) -> None:
-        self.control_port = control_port or _free_port()
+        self.control_port = control_port or free_local_port()
         self.tcp_port = tcp_port
         command = [str(VENV_BIN / "vicra-sim")]
         command += ["--tcp", f"127.0.0.1:{tcp_port}"] if tcp_port else ["--pty"]
@@ -254,7 +249,7 @@ class SimProcess:
 
 class TrackerServerProcess:
     def __init__(self, device_url: str, config: Path = SIM_CONFIG, extra: Sequence[str] = ()) -> None:
-        self.port = _free_port()
+        self.port = free_local_port()
         command = [
             str(VENV_BIN / "tracker-server"),
             "--config",

@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from .helpers import SIM_CONFIG, VENV_BIN, _free_port, stop_process, wait_for_port
+from navdemo.compose import free_local_port
+
+from .helpers import SIM_CONFIG, VENV_BIN, stop_process, wait_for_port
 
 pytestmark = pytest.mark.timeout(60)
 EXE = str(VENV_BIN / "tracker-server")
@@ -59,7 +61,7 @@ def _children(pid: int) -> list[int]:
 
 def test_sim_url_spawns_and_stops_the_simulator(igtl_peers: Path) -> None:
     """configs/sim.yaml as shipped (device sim://) works on its own and cleans up its simulator."""
-    port = _free_port()
+    port = free_local_port()
     proc = subprocess.Popen(
         [EXE, "--config", str(SIM_CONFIG), "--port", str(port)],
         stdout=subprocess.DEVNULL,

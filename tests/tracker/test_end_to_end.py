@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from navdemo.compose import free_local_port
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import Message, TransformBody, encode_message, transform_message
 from protocols.igtl.commands import build_command_message, parse_command_reply
 
-from .helpers import SIM_CONFIG, SimProcess, TrackerServerProcess, _free_port, stop_process
+from .helpers import SIM_CONFIG, SimProcess, TrackerServerProcess, stop_process
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -276,7 +277,7 @@ def test_pty_faults_recover_without_dropping_clients(stack, kind: str) -> None:
 
 
 def test_simulator_restart_over_tcp_resumes_stream(igtl_peers: Path) -> None:
-    tcp_port = _free_port()
+    tcp_port = free_local_port()
     sim = SimProcess(tcp_port=tcp_port, rate_hz=RATE_HZ)
     server = TrackerServerProcess(sim.url)
     watcher = None

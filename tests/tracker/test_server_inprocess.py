@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import Message, TransformBody
@@ -54,15 +55,6 @@ class Collector:
         return [m for m in self.messages if m.type == "TRANSFORM" and m.device_name == name]
 
 
-async def _wait_for(predicate, timeout: float = 5.0) -> None:
-    loop = asyncio.get_running_loop()
-    end = loop.time() + timeout
-    while not predicate():
-        if loop.time() > end:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(0.02)
-
-
 async def test_v1_v2_metadata_hidden_tool_and_return(rom_dir: Path) -> None:
     config = _config(rom_dir)
     peer = ScriptedNdiPeer(config.device.url, main_types=[2, 1])
@@ -74,7 +66,7 @@ async def test_v1_v2_metadata_hidden_tool_and_return(rom_dir: Path) -> None:
     try:
         await client_v2.start()
         await client_v1.start()
-        await _wait_for(
+        await wait_until(
             lambda: len(v2.transforms("StylusToTracker")) >= 5 and len(v1.transforms("StylusToTracker")) >= 5
         )
         # Reference hidden: nothing that depends on it is sent, to any client.
@@ -89,7 +81,7 @@ async def test_v1_v2_metadata_hidden_tool_and_return(rom_dir: Path) -> None:
         assert all(m.header_version == 1 and not m.metadata for m in v1.transforms("StylusToTracker"))
 
         peer.hidden.clear()
-        await _wait_for(lambda: len(v2.transforms("StylusTipToReference")) >= 3)
+        await wait_until(lambda: len(v2.transforms("StylusTipToReference")) >= 3)
         chained = v2.transforms("StylusToReference")[-1]
         assert chained.metadata["TransformValid"] == "1"
         np.testing.assert_allclose(chained.body.matrix[:3, 3], [-10, 0, 0], atol=1e-4)
@@ -102,7 +94,7 @@ async def test_v1_v2_metadata_hidden_tool_and_return(rom_dir: Path) -> None:
         count = len(v2.transforms("StylusToTracker"))
         await asyncio.sleep(0.3)
         assert len(v2.transforms("StylusToTracker")) == count
-        await _wait_for(lambda: len(v2.transforms("ReferenceToTracker")) > 10)
+        await wait_until(lambda: len(v2.transforms("ReferenceToTracker")) > 10)
         assert all(m.metadata["TransformValid"] == "1" for m in v2.messages if m.type == "TRANSFORM")
     finally:
         await client_v1.close()
@@ -122,14 +114,14 @@ async def test_send_invalid_sends_identity_with_status(rom_dir: Path) -> None:
     try:
         await client.start()
         await client_v1.start()
-        await _wait_for(
+        await wait_until(
             lambda: len([m for m in got.transforms("StylusToReference") if m.header_version == 2]) >= 2
         )
         invalid = [m for m in got.transforms("StylusToReference") if m.header_version == 2][-1]
         assert invalid.metadata == {"TransformStatus": "OUT_OF_VIEW", "TransformValid": "0"}
         np.testing.assert_array_equal(invalid.body.matrix, np.eye(4))
         # a v1 client cannot see a status, so it never gets the identity of an invalid pose
-        await _wait_for(lambda: len(got_v1.transforms("StylusToTracker")) > 5)  # valid: the stylus is seen
+        await wait_until(lambda: len(got_v1.transforms("StylusToTracker")) > 5)  # valid: the stylus is seen
         assert got_v1.transforms("StylusToReference") == []  # invalid: the reference is hidden
     finally:
         await client.close()
@@ -210,7 +202,7 @@ async def test_commands(rom_dir: Path) -> None:
             "persistent"
         ] == "TRUE"
         assert not (await ask("SaveConfig")).ok
-        await _wait_for(lambda: server.frames_received > 0)
+        await wait_until(lambda: server.frames_received > 0)
         status = await ask("GetStatus")
         assert status.ok and status.metadata["state"] == "tracking"
         assert status.metadata["StylusStatus"] == "OK"

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from navdemo.compose import free_local_port
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.commands import build_command_message, parse_command_reply
 from registration_service.config import BUNDLED_FEMUR
@@ -33,12 +34,6 @@ from .conftest import spread_points
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.timeout(120)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class SimControl:
@@ -115,7 +110,7 @@ class Stack:
         self.folder = folder
         self.sessions = folder / "sessions"
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self.tracker_port = free_port()
+        self.tracker_port = free_local_port()
         self.service_port = 0
         self.commander = Commander()
 
@@ -157,7 +152,7 @@ class Stack:
         self.start_service()
 
     def start_service(self) -> None:
-        self.service_port = free_port()
+        self.service_port = free_local_port()
         proc = self._spawn(
             "registration-service",
             [

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import (
@@ -115,17 +116,8 @@ async def run_peer(*argv: object) -> str:
     return out.decode(errors="replace")
 
 
-async def wait_for(predicate, timeout: float = 5.0) -> None:  # type: ignore[no-untyped-def]
-    loop = asyncio.get_running_loop()
-    end = loop.time() + timeout
-    while not predicate():
-        if loop.time() > end:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(0.05)
-
-
 async def test_outputs_arrive_on_connect(harness: Harness) -> None:
-    await wait_for(lambda: harness.latest("STRING", "RegistrationReport") is not None)
+    await wait_until(lambda: harness.latest("STRING", "RegistrationReport") is not None)
     report = harness.latest("STRING", "RegistrationReport")
     assert report is not None
     assert json.loads(report.body.text)["status"] == "failed"  # type: ignore[union-attr]
@@ -137,7 +129,7 @@ async def test_point_and_polydata_inputs_validated(harness: Harness) -> None:
     workflow = harness.service.workflow
     two = PointBody((PointElement("A", (0, 0, 0)), PointElement("B", (10, 0, 0))))
     await harness.client.send(Message("POINT", "PlannedLandmarks", two, header_version=2))
-    await wait_for(
+    await wait_until(
         lambda: any(m.type == "STATUS" and m.device_name == "PlannedLandmarks" for m in harness.received)
     )
     status = next(m for m in harness.received if m.type == "STATUS")
@@ -149,13 +141,13 @@ async def test_point_and_polydata_inputs_validated(harness: Harness) -> None:
     planned = spread_points(np.asarray(mesh.vertices), 4)
     body = PointBody(tuple(PointElement(f"P{i}", tuple(p), "Selected") for i, p in enumerate(planned)))
     await harness.client.send(Message("POINT", "PlannedLandmarks", body, header_version=2))
-    await wait_for(lambda: workflow.state.planned is not None)
+    await wait_until(lambda: workflow.state.planned is not None)
     assert workflow.state.planned is not None and workflow.state.planned.labels == ("P0", "P1", "P2", "P3")
 
     source_before = workflow.state.model.source if workflow.state.model else None
     lines_only = PolyDataBody(np.array([[0, 0, 0], [1, 0, 0]], dtype=float), lines=((0, 1),))
     await harness.client.send(Message("POLYDATA", "Model", lines_only, header_version=2))
-    await wait_for(
+    await wait_until(
         lambda: sum(m.type == "STATUS" and m.device_name == "Model" for m in harness.received) >= 1
     )
     assert (workflow.state.model.source if workflow.state.model else None) == source_before
@@ -164,7 +156,7 @@ async def test_point_and_polydata_inputs_validated(harness: Harness) -> None:
         np.asarray(mesh.vertices), polygons=tuple(tuple(t) for t in np.asarray(mesh.triangles))
     )
     await harness.client.send(Message("POLYDATA", "Model", polydata, header_version=2))
-    await wait_for(
+    await wait_until(
         lambda: workflow.state.model is not None and workflow.state.model.source == "POLYDATA Model", 15
     )
     assert workflow.state.model is not None and len(workflow.state.model.triangles) == len(mesh.triangles)
@@ -185,7 +177,7 @@ async def test_commands_both_forms_and_collection_over_the_wire(harness: Harness
     planned = spread_points(vertices, 4)
     body = PointBody(tuple(PointElement(f"P{i}", tuple(p), "Selected") for i, p in enumerate(planned)))
     await harness.client.send(Message("POINT", "PlannedLandmarks", body, header_version=2))
-    await wait_for(lambda: harness.service.workflow.state.planned is not None)
+    await wait_until(lambda: harness.service.workflow.state.planned is not None)
 
     harness.visible = False
     await asyncio.sleep(0.7)
@@ -200,18 +192,20 @@ async def test_commands_both_forms_and_collection_over_the_wire(harness: Harness
     ok, message, meta = await harness.command("RegisterLandmarks")
     assert ok, message
     assert float(meta["FRE"]) < 0.5
-    await wait_for(lambda: harness.latest("TRANSFORM", "ReferenceToRas") is not None)
+    await wait_until(lambda: harness.latest("TRANSFORM", "ReferenceToRas") is not None)
     transform = harness.latest("TRANSFORM", "ReferenceToRas")
     assert transform is not None and transform.metadata["RegistrationStatus"] == "ok"
     np.testing.assert_allclose(transform.body.matrix, TRUE_REFERENCE_TO_RAS, atol=0.05 * 10)  # type: ignore[union-attr]
     points = harness.latest("POINT", "CollectedLandmarks")
-    await wait_for(lambda: len(harness.latest("POINT", "CollectedLandmarks").body.points) == 4)  # type: ignore[union-attr]
+    await wait_until(lambda: len(harness.latest("POINT", "CollectedLandmarks").body.points) == 4)  # type: ignore[union-attr]
 
     late: list[Message] = []
     second = IgtlClient("127.0.0.1", harness.service.server.port, on_message=late.append)
     await second.start()
     try:
-        await wait_for(lambda: any(m.type == "TRANSFORM" and m.device_name == "ReferenceToRas" for m in late))
+        await wait_until(
+            lambda: any(m.type == "TRANSFORM" and m.device_name == "ReferenceToRas" for m in late)
+        )
         got = next(m for m in late if m.type == "TRANSFORM")
         assert got.header_version == 2 and "RegistrationRMS" in got.metadata
     finally:
@@ -265,11 +259,11 @@ async def test_inputs_from_the_reference_cpp_library(harness: Harness) -> None:
     await run_peer(
         send, "127.0.0.1", port, "--types", "POINT", "--device", "PlannedLandmarks", "--count", "1"
     )
-    await wait_for(lambda: any("PlannedLandmarks" in w for w in workflow.report()["warnings"]))
+    await wait_until(lambda: any("PlannedLandmarks" in w for w in workflow.report()["warnings"]))
     assert workflow.state.planned is None
     # Its POLYDATA is a unit cube of 6 quads: accepted and fan-triangulated into 12 triangles.
     await run_peer(send, "127.0.0.1", port, "--types", "POLYDATA", "--device", "Model", "--count", "1")
-    await wait_for(
+    await wait_until(
         lambda: workflow.state.model is not None and workflow.state.model.source == "POLYDATA Model", 10
     )
     assert workflow.state.model is not None

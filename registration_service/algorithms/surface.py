@@ -377,12 +377,10 @@ class _Solver:
         surface rows (Tukey: (1 − (r/c)²)², zero beyond c), unit weights for the whitened landmark rows."""
         residual, jacobian = terms["residual"], terms["jacobian"]
         if self.robust:
-            ratio = np.minimum((residual / cut[:, None]) ** 2, 1.0)
-            weights = self.w_s * (1.0 - ratio) ** 2
-            objective = (self.w_s / 3.0) * np.square(cut) * (1.0 - (1.0 - ratio) ** 3).sum(axis=1)
+            weights = self.w_s * (1.0 - np.minimum((residual / cut[:, None]) ** 2, 1.0)) ** 2
         else:
             weights = np.full(residual.shape, self.w_s)
-            objective = self.w_s * (residual**2).sum(axis=1)
+        objective = self.w_s * self._surface_cost(residual, cut[:, None]).sum(axis=1)
         landmarks = self._landmark_terms(rotations, translations)
         if landmarks is not None:
             error, landmark_jacobian, _ = landmarks

@@ -262,6 +262,7 @@ async def _suggest_point(w: Workflow, a: Attributes) -> Outcome:
 async def _get_report(w: Workflow, a: Attributes) -> Outcome:
     a.only()
     report = w.report()
+    await w.outputs_written()  # the reply also means the session's files show this report
     return Outcome(
         w.report_json(report), {"ReportStatus": str(report["status"]), "Step": str(report["step"])}
     )

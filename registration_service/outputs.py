@@ -9,6 +9,8 @@ ReferenceToRas transform in Slicer), and ``residuals.png`` (per-point residuals)
 from __future__ import annotations
 
 import logging
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -77,3 +79,40 @@ def write_session_outputs(folder: Path, state: SessionState, report: dict[str, A
             )
             written.append(folder / PLOT_NAME)
     return written
+
+
+class SessionOutputWriter:
+    """Writes session files on one worker thread, so the event loop never waits for them.
+
+    Drawing the residual plot and writing the transform take a few hundred milliseconds on a loaded cart;
+    on the loop that delayed every status reply and the pose book behind them. A folder that already has a
+    write queued gets only the newest state written (each call passes a snapshot: ``SessionState.copy()``).
+    """
+
+    def __init__(self) -> None:
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="session-outputs")
+        self._lock = threading.Lock()
+        self._pending: dict[Path, tuple[SessionState, dict[str, Any]]] = {}
+        self._last: Future[None] | None = None
+
+    def submit(self, folder: Path, state: SessionState, report: dict[str, Any]) -> None:
+        with self._lock:
+            queued = folder in self._pending
+            self._pending[folder] = (state, report)
+            if not queued:
+                self._last = self._executor.submit(self._write, folder)
+
+    def flush(self, timeout_s: float | None = None) -> None:
+        """Wait until every submitted state is on disk (one worker: the last job ends after all others)."""
+        with self._lock:
+            last = self._last
+        if last is not None:
+            last.result(timeout_s)
+
+    def _write(self, folder: Path) -> None:
+        with self._lock:
+            state, report = self._pending.pop(folder)
+        try:
+            write_session_outputs(folder, state, report)
+        except Exception:
+            logger.exception("writing session outputs to %s failed", folder)

@@ -256,6 +256,7 @@ class PanelServer:
 
     async def _file(self, request: web.Request) -> web.StreamResponse:
         name = request.match_info["name"]
+        await self.workflow.outputs_written()
         folder = self.workflow.session.folder if self.workflow.session else None
         if folder is None or "/" in name or "\\" in name or name.startswith("."):
             raise web.HTTPNotFound()

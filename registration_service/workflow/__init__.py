@@ -38,6 +38,8 @@ from registration_service.workflow.pivot import PivotSteps
 from registration_service.workflow.reporting import report_text, session_report, to_jsonable
 from registration_service.workflow.verification import VerificationSteps
 
+OUTPUTS_FLUSH_TIMEOUT_S = 30.0  # on shutdown: the session files are brought up to date first
+
 __all__ = [
     "CommandFailed",
     "ConfiguredInputError",
@@ -82,6 +84,7 @@ class Workflow(LiveSteps, InputSteps, PivotSteps, VerificationSteps):
         """Stop without finishing the session (it resumes on the next start); outputs are brought up to date."""
         if self.session is not None:
             self._write_outputs()
+            self._outputs.flush(OUTPUTS_FLUSH_TIMEOUT_S)
             self.session.close(finished=False)
             self.session = None
 

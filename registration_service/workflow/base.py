@@ -24,6 +24,7 @@ from registration_service.collection import (
     still_window_average,
 )
 from registration_service.config import ServiceConfig
+from registration_service.outputs import SessionOutputWriter
 from registration_service.poses import PoseBook, ToolState
 from registration_service.session import Session, SessionState, SessionStore
 from registration_service.workflow.common import CommandFailed, matrix_list, pointer_is_tip
@@ -54,6 +55,7 @@ class WorkflowBase:
         self._sampling_min_distance: float | None = None
         self._pivot: PivotRecorder | None = None
         self._lock = asyncio.Lock()
+        self._outputs = SessionOutputWriter()
         self.tracker_connected: Callable[[], bool] = lambda: False
 
     def _defaults(self) -> dict[str, Any]:
@@ -206,12 +208,12 @@ class WorkflowBase:
         return json.dumps(self.report() if report is None else report, allow_nan=False)
 
     def _write_outputs(self) -> None:
-        """Report JSON, error table CSV, transform (.h5), markups and residual plot in the session folder."""
+        """Report JSON, error table CSV, transform (.h5), markups and residual plot in the session folder,
+        written off the loop from a snapshot of the state (:meth:`outputs_written` waits for them)."""
         if self.session is None:
             return
-        try:
-            from registration_service.outputs import write_session_outputs
+        self._outputs.submit(self.session.folder, self.state.copy(), self.report())
 
-            write_session_outputs(self.session.folder, self.state, self.report())
-        except Exception:
-            logger.exception("writing session outputs to %s failed", self.session.folder)
+    async def outputs_written(self) -> None:
+        """Wait, without holding the loop, until the session files show the current state."""
+        await asyncio.to_thread(self._outputs.flush)

@@ -466,6 +466,7 @@ async def test_a_changed_plan_withdraws_the_registration_and_unpairs_moved_landm
     assert (await run(workflow, "RegisterLandmarks")).ok
     assert workflow.session is not None
     transform_file = workflow.session.folder / "ReferenceToRas.h5"
+    await workflow.outputs_written()
     assert transform_file.is_file()
 
     swapped = planned[[1, 0, 2, 3]]  # L1 and L2 now sit at each other's places
@@ -475,6 +476,7 @@ async def test_a_changed_plan_withdraws_the_registration_and_unpairs_moved_landm
 
     assert sorted(workflow.state.landmarks) == [3, 4]  # only the unchanged planned points keep their pairs
     assert workflow.state.reference_to_ras is None
+    await workflow.outputs_written()
     assert not transform_file.exists()
     messages = RegistrationService.output_messages(SimpleNamespace(workflow=workflow))  # type: ignore[arg-type]
     withdrawn = [m for m in messages if m.type == "TRANSFORM" and m.device_name == "ReferenceToRas"]
@@ -515,3 +517,39 @@ async def test_without_a_tip_calibration_collection_is_refused_until_pivot_calib
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         flow.close()
+
+
+async def test_session_files_are_written_off_the_loop(
+    workflow: Workflow, femur_vertices: np.ndarray, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """While the session files are being written the service keeps answering; GetReport answers once the
+    files show the state it reports, and only the newest of several queued states is written."""
+    import threading
+
+    import registration_service.outputs as outputs
+
+    real = outputs.write_session_outputs
+    release = threading.Event()
+    written: list[int] = []
+
+    def held(folder: Path, state: Any, report: dict[str, Any]) -> list[Path]:
+        release.wait(20)
+        written.append(len(state.planned.labels) if state.planned else 0)
+        return real(folder, state, report)
+
+    monkeypatch.setattr(outputs, "write_session_outputs", held)
+    for count in (3, 4, 5):  # the first write is held; the next two queue, and only the newest is kept
+        plan = write_plan(tmp_path / f"plan{count}.csv", spread_points(femur_vertices, count))
+        reply = await run(workflow, "SetPlannedLandmarks", File=plan)
+        assert reply.ok, reply.message
+    assert (await run(workflow, "GetStatus")).ok
+    report = asyncio.create_task(run(workflow, "GetReport"))
+    await asyncio.sleep(0.2)
+    assert not report.done(), "GetReport answered before the session files were written"
+    release.set()
+    reply = await asyncio.wait_for(report, 20)
+    assert reply.ok, reply.message
+    assert written == [3, 5]
+    assert workflow.session is not None
+    on_disk = json.loads((workflow.session.folder / "registration-report.json").read_text())
+    assert len(on_disk["inputs"]["planned_landmarks"]["labels"]) == 5

@@ -6,7 +6,8 @@ declares, finds a service's program as a host process (to kill it as a crash wou
 everything with ``down -v``. :func:`run_workflow` drives the registration workflow from the host through
 ``regctl`` on the published ports, sends the plan as POINT ``PlannedLandmarks`` (as 3D Slicer does: the
 containers cannot read the host's files), touches with vicra-sim's stylus over its control port, and
-compares the published ``ReferenceToRas`` with the simulator's ground truth over the model's vertices.
+compares the published ``ReferenceToRas`` with the simulator's ground truth (for the reference as the tracker
+sees it) over the model's vertices.
 
 Used by tests/compose and by the cart benchmark (bench/cart.py).
 """
@@ -399,7 +400,7 @@ def run_workflow(
         steps.append(f"RegisterSurface: {regctl.check('RegisterSurface').message.splitlines()[0]}")
         outcome = regctl.check("GetReport")
         report = outcome.reply.get("report") or json.loads(outcome.message)
-        true_matrix = sim.reference_to_ras()
+        true_matrix = sim.reference_to_ras(as_tracked=True)
     matrix, _ = received_reference_to_ras(host, registration_port)
     errors = planning.target_errors(matrix, true_matrix, surface.vertices)
     return WorkflowResult(

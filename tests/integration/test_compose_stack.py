@@ -160,7 +160,8 @@ def test_workflow_through_regctl_matches_ground_truth(
             collect(stack, bin_dir, "CollectSurfacePoint")
         regctl(stack, bin_dir, "RegisterSurface")
         reply = regctl(stack, bin_dir, "GetReport")
-        truth = np.asarray(control(cmd="ground_truth")["ReferenceToRas"], dtype=float)
+        # the truth for the reference as the tracker sees it: its own systematic error cancels in navigation
+        truth = np.asarray(control(cmd="ground_truth")["ReferenceToRasAsTracked"], dtype=float)
     finally:
         control.close()
 

@@ -313,7 +313,13 @@ def test_live_registration_while_sampling(stack: Stack, bone: Bone, listener: Li
         time.sleep(0.05)
     record = [m for m in listener.since(mark, "ReferenceToRas") if m.metadata.get("Live") == "0"][-1]
     assert record.metadata["RegistrationStep"] == "surface"
-    np.testing.assert_allclose(record.body.matrix, live[-1].body.matrix, atol=0.05)  # type: ignore[attr-defined]
+    # the fit of record starts again from the landmarks and is robust over all points; the last live fit may
+    # lack the newest point: the two agree well inside the expected TRE over the bone
+    difference = np.asarray(record.body.matrix) @ np.linalg.inv(np.asarray(live[-1].body.matrix))  # type: ignore[attr-defined]
+    moved = np.linalg.norm(
+        (difference[:3, :3] @ bone.vertices.T).T + difference[:3, 3] - bone.vertices, axis=1
+    )
+    assert moved.max() < 0.5 * float(live[-1].metadata["ExpectedTRE"]) + 0.1, (moved.max(), live[-1].metadata)
     assert status(stack)["Live"] == "0"
 
 

@@ -105,18 +105,6 @@ def phantom_path(options: DemoOptions) -> Path:
     return options.out / "phantom.ply"
 
 
-def write_phantom_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    header = (
-        "ply\nformat ascii 1.0\ncomment SPACE=RAS\n"
-        f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    rows = [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
-    rows += [f"3 {a} {b} {c}" for a, b, c in triangles]
-    path.write_text(header + "\n".join(rows) + "\n", encoding="ascii")
-
-
 def slicer_model_path(options: DemoOptions, model: Path) -> Path:
     """The model as the service uses it (RAS, declared ``comment SPACE=RAS``), for 3D Slicer to load as it is."""
     return options.out / f"{model.stem}.ply"
@@ -185,7 +173,7 @@ class Demo:
     def prepare_inputs(self) -> None:
         """Load the model and the plan (and write the simulator's phantom copy) before anything starts;
         raises InputError naming the file and the problem."""
-        from registration_service.io.mesh import MeshFormatError, load_mesh
+        from registration_service.io.mesh import MeshFormatError, load_mesh, write_ply
         from registration_service.io.points import PointFormatError, load_points
 
         self.model_path = self.options.model or bundled_model()
@@ -201,8 +189,8 @@ class Demo:
             raise InputError(str(exc)) from None
         self.surface = planning.prepare_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
         if self.options.model is not None:
-            write_phantom_ply(phantom_path(self.options), self.surface.vertices, self.surface.triangles)
-        write_phantom_ply(
+            write_ply(phantom_path(self.options), self.surface.vertices, self.surface.triangles)
+        write_ply(
             slicer_model_path(self.options, self.model_path),
             np.asarray(mesh.vertices),
             np.asarray(mesh.triangles),

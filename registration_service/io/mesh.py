@@ -21,6 +21,9 @@ ReadDataInternal``, Slicer 5), so the service uses exactly the surface Slicer sh
   a bone of the wrong size.
 
 LPS -> RAS negates x and y, a rotation by 180 degrees about z, so triangle winding is unchanged.
+
+:func:`write_ply` writes a RAS surface the other way: an ASCII PLY declaring ``SPACE=RAS`` (what the panel
+serves to Slicer and navdemo hands to the simulator).
 """
 
 from __future__ import annotations
@@ -236,6 +239,28 @@ def _read_stl_ascii(data: bytes) -> tuple[FloatArray, IntArray, Space | None]:
 
 
 # --- PLY ------------------------------------------------------------------------------------------------------
+
+
+def ply_text(vertices: npt.ArrayLike, triangles: npt.ArrayLike) -> str:
+    """An ASCII PLY of a RAS triangle surface, declared as 3D Slicer reads it (``comment SPACE=RAS``)."""
+    points = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    header = (
+        "ply\nformat ascii 1.0\ncomment SPACE=RAS\n"
+        f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    rows = [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in points]
+    rows += [f"3 {a} {b} {c}" for a, b, c in faces]
+    return header + "\n".join(rows) + "\n"
+
+
+def write_ply(path: str | Path, vertices: npt.ArrayLike, triangles: npt.ArrayLike) -> None:
+    """Write :func:`ply_text` to ``path`` (its folder is created)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(ply_text(vertices, triangles), encoding="ascii")
+
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 from aiohttp import web
 
 from registration_service.commands import COMMANDS, execute
+from registration_service.io.mesh import ply_text
 from registration_service.panel.access import LoopbackPolicy, Policy, new_token
 from registration_service.panel.state import SESSION_FILE_SUFFIXES, panel_state
 
@@ -275,18 +276,6 @@ def _first(items: list[str], current: str | None) -> list[str]:
     if current and current in items:
         return [current, *[i for i in items if i != current]]
     return items
-
-
-def ply_text(vertices: Any, triangles: Any) -> str:
-    """An ASCII PLY of a RAS model, declared as 3D Slicer reads it (``comment SPACE=RAS``)."""
-    header = (
-        "ply\nformat ascii 1.0\ncomment SPACE=RAS\n"
-        f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    rows = [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
-    rows += [f"3 {a} {b} {c}" for a, b, c in triangles]
-    return header + "\n".join(rows) + "\n"
 
 
 def _dumps(data: Any) -> str:

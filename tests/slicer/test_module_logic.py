@@ -70,8 +70,7 @@ def test_served_model_is_what_slicer_loads_in_the_service_space(tmp_path: Path) 
     """The module saves /model.ply and loads it with Slicer's model reader: that reader (tests/io's transcription
     on VTK's readers) must give exactly the service's RAS vertices."""
     from registration_service.config import BUNDLED_FEMUR
-    from registration_service.io.mesh import load_mesh
-    from registration_service.panel.server import ply_text
+    from registration_service.io.mesh import load_mesh, ply_text
     from tests.io.slicer_reference import slicer_model
 
     mesh = load_mesh(BUNDLED_FEMUR)

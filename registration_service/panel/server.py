@@ -1,13 +1,14 @@
 """The workflow panel's HTTP server (aiohttp), in the registration service's own event loop.
 
 Routes:
-- ``GET /``: the page; ``GET /static/…``: its script and style (built from ``panel/web`` by the Makefile).
+- ``GET /``: the page; ``GET /static/…``: its script and style (built from ``panel/src`` by the Makefile).
 - ``GET /api/state``: the panel snapshot (``state.panel_state``); ``GET /api/events``: the same, live, as
   server-sent events (on every change and a few times a second for the tools and the stylus tip).
 - ``POST /api/command`` ``{"name": ..., "attributes": {...}}``: runs the command through
   ``registration_service.commands.execute``, the implementation and journal OpenIGTLink commands use; the
-  reply is ``{"ok", "message", "metadata"}``. Refused when the access policy refuses the client (HTTP 403,
-  with the reason).
+  reply is ``{"ok", "message", "metadata"}``. A command that is not read-only (``commands.READ_ONLY``) is
+  refused when the service's ``AccessPolicy`` refuses the client (HTTP 403, with the reason); a ``Secret``
+  attribute is taken out first (never logged) and presented to the policy, as on OpenIGTLink.
 - ``POST /api/login`` ``{"secret": ...}``: a remote browser presents the secret once and gets a session
   cookie that stands for it.
 - ``GET /api/model``: the model's vertices and triangles (RAS mm) for the 3D view; ``GET /model.ply``: the
@@ -27,9 +28,10 @@ from typing import TYPE_CHECKING, Any
 
 from aiohttp import web
 
-from registration_service.commands import COMMANDS, execute
+from protocols.access import AccessPolicy, take_secret
+from registration_service.commands import COMMANDS, READ_ONLY, execute
 from registration_service.io.mesh import ply_text
-from registration_service.panel.access import LoopbackPolicy, Policy, new_token
+from registration_service.panel.access import new_token
 from registration_service.panel.state import SESSION_FILE_SUFFIXES, panel_state
 
 if TYPE_CHECKING:
@@ -53,11 +55,11 @@ def static_dir() -> Path:
 
 
 class PanelServer:
-    def __init__(self, workflow: Workflow, host: str, port: int, policy: Policy | None = None) -> None:
+    def __init__(self, workflow: Workflow, host: str, port: int, policy: AccessPolicy | None = None) -> None:
         self.workflow = workflow
         self.host = host
         self.port = port
-        self.policy: Policy = policy or LoopbackPolicy()
+        self.policy = policy if policy is not None else AccessPolicy()
         self._tokens: set[str] = set()
         self._changed = asyncio.Event()
         self._runner: web.AppRunner | None = None
@@ -109,12 +111,12 @@ class PanelServer:
         self._changed.set()
 
     # -- access ----------------------------------------------------------------------------------
-    def _refusal(self, request: web.Request) -> str | None:
-        address = request.remote or ""
+    def _refusal(self, request: web.Request, secret: str | None = None) -> str | None:
+        """None when this client may change state: a logged-in browser, else the service's access rule."""
         token = request.cookies.get(COOKIE)
         if token is not None and token in self._tokens:
             return None
-        return self.policy.refusal(address, None)
+        return self.policy.refusal(request.remote or "", secret)
 
     # -- routes ----------------------------------------------------------------------------------
     async def _index(self, request: web.Request) -> web.StreamResponse:
@@ -171,13 +173,13 @@ class PanelServer:
             return web.json_response(
                 {"ok": False, "message": 'expected {"name": "...", "attributes": {...}}'}, status=400
             )
-        text_attributes = {str(k): str(v) for k, v in attributes.items()}
-        read_only = name in ("GetStatus", "GetReport")
-        refusal = None if read_only else self._refusal(request)
+        text_attributes, secret = take_secret({str(k): str(v) for k, v in attributes.items()})
+        # a wrong secret is refused even on a read-only command, as on OpenIGTLink (protocols.access)
+        refusal = None if name in READ_ONLY and secret is None else self._refusal(request, secret)
         if refusal is not None:
             logger.warning("panel: %s from %s refused: %s", name, request.remote, refusal)
             return web.json_response(
-                {"ok": False, "message": f"{name} refused: {refusal}", "metadata": {}}, status=403
+                {"ok": False, "message": f"{name} {refusal}", "metadata": {}}, status=403
             )
         logger.info("panel: %s %s from %s", name, text_attributes, request.remote)
         reply = await execute(self.workflow, name, text_attributes)

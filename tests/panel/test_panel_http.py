@@ -1,38 +1,53 @@
-"""The panel's HTTP side in the service's own loop: the snapshot, commands through the one command layer and
-journal, the access rule (127.0.0.2 stands in for a remote browser), the secret entered once, the files."""
+"""The panel's HTTP side in the service's own loop, with the service's own AccessPolicy (a secret file): the
+snapshot, commands through the one command layer and journal, the access rule (127.0.0.2 stands in for a
+remote browser), the secret entered once, the files."""
 
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import aiohttp
 import numpy as np
 import pytest
 
-from registration_service.config import BUNDLED_FEMUR, Endpoint, ServiceConfig
+from protocols.access import AccessPolicy
+from registration_service.config import (
+    BUNDLED_FEMUR,
+    Endpoint,
+    ServiceConfig,
+)
 from registration_service.io.mesh import load_mesh
-from registration_service.panel.access import LoopbackPolicy
 from registration_service.panel.server import PanelServer
 from registration_service.poses import PoseBook
 from registration_service.workflow import Workflow
 
+SECRET = "open sesame"
 
-@pytest.fixture
-async def panel(tmp_path: Path) -> AsyncIterator[PanelServer]:
-    config = ServiceConfig(session_dir=tmp_path / "sessions", panel=Endpoint("127.0.0.1", 0))
+
+async def _serve(tmp_path: Path, config: ServiceConfig) -> AsyncIterator[PanelServer]:
     workflow = Workflow(config, PoseBook(config.collection.pose_max_age_s))
     workflow.open()
     secret = tmp_path / "secret"
-    secret.write_text("open sesame\n")
-    server = PanelServer(workflow, "127.0.0.1", 0, LoopbackPolicy(secret="open sesame"))
+    secret.write_text(SECRET + "\n")
+    secret.chmod(0o600)
+    server = PanelServer(workflow, "127.0.0.1", 0, AccessPolicy.from_settings(secret_file=secret))
     await server.start()
     try:
         yield server
     finally:
         await server.close()
         workflow.close()
+
+
+@pytest.fixture
+async def panel(tmp_path: Path) -> AsyncIterator[PanelServer]:
+    config = ServiceConfig(session_dir=tmp_path / "sessions", panel=Endpoint("127.0.0.1", 0))
+    async for server in _serve(tmp_path, config):
+        yield server
 
 
 def _remote_session() -> aiohttp.ClientSession:
@@ -42,6 +57,17 @@ def _remote_session() -> aiohttp.ClientSession:
     )
 
 
+async def _command(
+    http: aiohttp.ClientSession, panel: PanelServer, name: str, **attributes: Any
+) -> tuple[int, dict[str, Any]]:
+    async with http.post(panel.url + "api/command", json={"name": name, "attributes": attributes}) as r:
+        return r.status, await r.json()
+
+
+def _journal(panel: PanelServer) -> bytes:
+    return (Path(panel.workflow.session.folder) / "journal.jsonl").read_bytes()  # type: ignore[union-attr]
+
+
 async def test_state_and_a_command_through_the_command_layer(panel: PanelServer) -> None:
     async with aiohttp.ClientSession() as http:
         async with http.get(panel.url + "api/state") as r:
@@ -49,14 +75,13 @@ async def test_state_and_a_command_through_the_command_layer(panel: PanelServer)
         assert state["model"]["name"] == BUNDLED_FEMUR.name and state["access"]["may_change"]
         assert [t["role"] for t in state["tools"]] == ["Stylus", "Reference"]
         assert state["tools"][0]["status"] == "missing"  # the tracker never sent it
+        status, reply = await _command(http, panel, "CollectLandmark", Index=1)
+        assert status == 200 and not reply["ok"] and "planned" in reply["message"].lower()
+        status, reply = await _command(http, panel, "Bogus")
+        assert "Unknown command" in reply["message"]
         async with http.post(
-            panel.url + "api/command", json={"name": "CollectLandmark", "attributes": {"Index": 1}}
+            panel.url + "api/command", data=b"{not json", headers={"Content-Type": "application/json"}
         ) as r:
-            reply = await r.json()
-        assert r.status == 200 and not reply["ok"] and "planned" in reply["message"].lower()
-        async with http.post(panel.url + "api/command", json={"name": "Bogus", "attributes": {}}) as r:
-            assert "Unknown command" in (await r.json())["message"]
-        async with http.post(panel.url + "api/command", data=b"{not json") as r:
             assert r.status == 400
         async with http.get(panel.url + "api/model") as r:
             model = await r.json()
@@ -69,24 +94,53 @@ async def test_state_and_a_command_through_the_command_layer(panel: PanelServer)
     assert journal.is_file()
 
 
-async def test_remote_browser_is_refused_until_it_enters_the_secret(panel: PanelServer) -> None:
+async def test_remote_browser_reads_but_changes_nothing_until_it_enters_the_secret(
+    panel: PanelServer,
+) -> None:
+    before, journal = panel.workflow.state.session_id, _journal(panel)
     async with _remote_session() as http:
         async with http.get(panel.url + "api/state") as r:  # reading is open
             state = await r.json()
+        assert r.status == 200 and state["session"] == before
         assert not state["access"]["may_change"] and "secret" in state["access"]["reason"]
-        async with http.post(panel.url + "api/command", json={"name": "Reset", "attributes": {}}) as r:
-            reply = await r.json()
-        assert r.status == 403 and "127.0.0.2" in reply["message"] and "refused" in reply["message"]
-        before = panel.workflow.state.session_id
+        status, reply = await _command(http, panel, "Reset")
+        assert status == 403 and "127.0.0.2" in reply["message"] and "refused" in reply["message"]
+        status, reply = await _command(http, panel, "ClearPoints", Group="All")
+        assert status == 403, reply
+        # read-only commands are open, the same list as on OpenIGTLink (commands.READ_ONLY)
+        for name in ("GetStatus", "GetReport", "SuggestPoint"):
+            status, reply = await _command(http, panel, name)
+            assert status == 200 and "refused" not in reply["message"], (name, reply)
+        assert panel.workflow.state.session_id == before and _journal(panel) == journal
         async with http.post(panel.url + "api/login", json={"secret": "wrong"}) as r:
-            assert r.status == 403
-        async with http.post(panel.url + "api/login", json={"secret": "open sesame"}) as r:
+            assert r.status == 403 and "wrong" in (await r.json())["message"]
+        assert not (await _command(http, panel, "Reset"))[1]["ok"]
+        async with http.post(panel.url + "api/login", json={"secret": SECRET}) as r:
             assert r.status == 200
-        async with http.post(panel.url + "api/command", json={"name": "Reset", "attributes": {}}) as r:
-            reply = await r.json()
-        assert reply["ok"] and panel.workflow.state.session_id != before
+        status, reply = await _command(http, panel, "Reset")
+        assert status == 200 and reply["ok"] and panel.workflow.state.session_id != before
         async with http.get(panel.url + "api/state") as r:
             assert (await r.json())["access"]["may_change"]
+
+
+async def test_the_secret_attribute_is_presented_never_logged_nor_passed_on(
+    panel: PanelServer, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.DEBUG)
+    before = panel.workflow.state.session_id
+    async with _remote_session() as http:
+        status, reply = await _command(http, panel, "Reset", Secret="not it")
+        assert status == 403 and panel.workflow.state.session_id == before
+        status, reply = await _command(http, panel, "GetStatus", Secret="not it")  # a wrong secret is refused
+        assert status == 403
+        status, reply = await _command(http, panel, "Reset", Secret=SECRET)
+        assert status == 200 and reply["ok"], reply  # not "unknown attribute Secret"
+        after = panel.workflow.state.session_id
+        assert after != before
+        status, reply = await _command(http, panel, "GetStatus", Secret=SECRET)
+        assert status == 200 and reply["ok"], reply
+    assert "Reset" in caplog.text and SECRET not in caplog.text and "not it" not in caplog.text
+    assert SECRET.encode() not in _journal(panel)
 
 
 async def test_session_files_are_served_and_nothing_else(panel: PanelServer) -> None:

@@ -151,6 +151,9 @@ class ServiceConfig:
     session_dir: Path = field(default_factory=lambda: Path("sessions"))
     # The workflow panel's HTTP address (contract "The panel"); loopback by default like the other ports.
     panel: Endpoint = field(default_factory=lambda: Endpoint("127.0.0.1", 18946))
+    # Names (besides localhost and IP addresses) browsers may reach a panel on a non-loopback address by
+    # (``panel.host_names``; registration_service/panel/access.py: against DNS rebinding).
+    panel_host_names: tuple[str, ...] = ()
     access: AccessSettings = field(default_factory=AccessSettings)
 
     @property
@@ -367,7 +370,14 @@ def config_from_mapping(raw: Any, base: Path) -> ServiceConfig:
         "",
     )
     panel = _mapping(data.get("panel"), "panel")
-    _check_keys(panel, {"host", "port"}, "panel")
+    _check_keys(panel, {"host", "port", "host_names"}, "panel")
+    host_names = panel.get("host_names", [])
+    if not isinstance(host_names, list) or not all(
+        isinstance(n, str) and n.strip() and not any(c in n for c in "/ :[]") for n in host_names
+    ):
+        raise ConfigError(
+            "panel.host_names", f"expected a list of host names such as [cart-01], got {host_names!r}"
+        )
     tracker = _mapping(data.get("tracker"), "tracker")
     _check_keys(tracker, {"host", "port"}, "tracker")
     server = _mapping(data.get("server"), "server")
@@ -476,6 +486,7 @@ def config_from_mapping(raw: Any, base: Path) -> ServiceConfig:
         guidance=guidance,
         session_dir=session_dir,
         panel=Endpoint(str(panel.get("host", "127.0.0.1")), _port(panel.get("port", 18946), "panel.port")),
+        panel_host_names=tuple(n.strip() for n in host_names),
     )
 
 

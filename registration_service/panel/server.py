@@ -11,6 +11,9 @@ Routes:
   attribute is taken out first (never logged) and presented to the policy, as on OpenIGTLink.
 - ``POST /api/login`` ``{"secret": ...}``: a remote browser presents the secret once and gets a session
   cookie that stands for it.
+- Every request must name the panel in ``Host`` and every POST be JSON from the panel's own page
+  (``panel/access.py``: forged cross-site requests and DNS rebinding), else HTTP 403 with the reason.
+  ``/api/events`` only streams out (it takes no commands).
 - ``GET /api/model``: the model's vertices and triangles (RAS mm) for the 3D view; ``GET /model.ply``: the
   same model as a PLY declaring ``SPACE=RAS``, which 3D Slicer loads where the service has it.
 - ``GET /files/{name}``: a file of the current session (the report, the error table, the transform, …).
@@ -22,6 +25,7 @@ import asyncio
 import contextlib
 import json
 import logging
+from collections.abc import Awaitable, Callable
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,13 +35,14 @@ from aiohttp import web
 from protocols.access import AccessPolicy, take_secret
 from registration_service.commands import COMMANDS, READ_ONLY, execute
 from registration_service.io.mesh import ply_text
-from registration_service.panel.access import new_token
+from registration_service.panel.access import RequestRules, new_token
 from registration_service.panel.state import SESSION_FILE_SUFFIXES, panel_state
 
 if TYPE_CHECKING:
     from registration_service.workflow import Workflow
 
 logger = logging.getLogger(__name__)
+Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 
 LIVE_INTERVAL_S = 0.2
 COOKIE = "navreg_panel"
@@ -60,6 +65,7 @@ class PanelServer:
         self.host = host
         self.port = port
         self.policy = policy if policy is not None else AccessPolicy()
+        self.rules = RequestRules(host, workflow.config.panel_host_names)
         self._tokens: set[str] = set()
         self._changed = asyncio.Event()
         self._runner: web.AppRunner | None = None
@@ -73,7 +79,7 @@ class PanelServer:
         return f"http://{host}:{self._site_port}/"
 
     async def start(self) -> None:
-        app = web.Application(client_max_size=MAX_BODY_BYTES)
+        app = web.Application(client_max_size=MAX_BODY_BYTES, middlewares=[self._guard])
         app.add_routes(
             [
                 web.get("/", self._index),
@@ -111,6 +117,21 @@ class PanelServer:
         self._changed.set()
 
     # -- access ----------------------------------------------------------------------------------
+    @web.middleware
+    async def _guard(self, request: web.Request, handler: Handler) -> web.StreamResponse:
+        """Refuse (403, nothing done) a request for another host, or a POST not sent by the panel's page."""
+        refusal = self.rules.host_refusal(request.host)
+        if refusal is None and request.method == "POST":
+            refusal = self.rules.post_refusal(
+                request.content_type, request.headers.get("Origin"), request.scheme, request.host
+            )
+        if refusal is not None:
+            logger.warning(
+                "panel: %s %s from %s refused: %s", request.method, request.path, request.remote, refusal
+            )
+            return web.json_response({"ok": False, "message": refusal, "metadata": {}}, status=403)
+        return await handler(request)
+
     def _refusal(self, request: web.Request, secret: str | None = None) -> str | None:
         """None when this client may change state: a logged-in browser, else the service's access rule."""
         token = request.cookies.get(COOKIE)

@@ -1,6 +1,6 @@
 """The panel's HTTP side in the service's own loop, with the service's own AccessPolicy (a secret file): the
 snapshot, commands through the one command layer and journal, the access rule (127.0.0.2 stands in for a
-remote browser), the secret entered once, the files."""
+remote browser), the secret entered once, forged requests refused, the files."""
 
 from __future__ import annotations
 
@@ -17,10 +17,13 @@ import pytest
 from protocols.access import AccessPolicy
 from registration_service.config import (
     BUNDLED_FEMUR,
+    ConfigError,
     Endpoint,
     ServiceConfig,
+    config_from_mapping,
 )
 from registration_service.io.mesh import load_mesh
+from registration_service.panel.access import RequestRules
 from registration_service.panel.server import PanelServer
 from registration_service.poses import PoseBook
 from registration_service.workflow import Workflow
@@ -141,6 +144,65 @@ async def test_the_secret_attribute_is_presented_never_logged_nor_passed_on(
         assert status == 200 and reply["ok"], reply
     assert "Reset" in caplog.text and SECRET not in caplog.text and "not it" not in caplog.text
     assert SECRET.encode() not in _journal(panel)
+
+
+async def test_forged_requests_from_this_computer_change_nothing(panel: PanelServer) -> None:
+    """A page from another site, open in a browser on this computer, reaches the panel from 127.0.0.1."""
+    before, journal = panel.workflow.state.session_id, _journal(panel)
+    body = json.dumps({"name": "Reset", "attributes": {}})
+    own = panel.url.rstrip("/")
+    forged = [
+        {"data": body, "headers": {"Content-Type": "text/plain"}},  # a "simple" cross-site request
+        {"data": body, "headers": {"Content-Type": "application/x-www-form-urlencoded"}},
+        {"data": body, "headers": {"Content-Type": "text/plain", "Origin": own}},
+        {"data": body, "headers": {"Content-Type": "application/json", "Origin": "http://evil.example"}},
+        {"data": body, "headers": {"Content-Type": "application/json", "Origin": "null"}},
+        # DNS rebinding: the attacker's name now points at 127.0.0.1, so the page is "same origin"
+        {
+            "data": body,
+            "headers": {
+                "Content-Type": "application/json",
+                "Host": "evil.example:" + own.rsplit(":", 1)[1],
+                "Origin": "http://evil.example:" + own.rsplit(":", 1)[1],
+            },
+        },
+    ]
+    async with aiohttp.ClientSession() as http:
+        for request in forged:
+            for route in ("api/command", "api/login"):
+                async with http.post(panel.url + route, **request) as r:
+                    reply = await r.json()
+                assert r.status == 403 and not reply["ok"] and reply["message"].startswith("refused"), (
+                    request,
+                    reply,
+                )
+        async with http.get(panel.url + "api/state", headers={"Host": "evil.example"}) as r:
+            assert r.status == 403 and "localhost" in (await r.json())["message"]
+        assert panel.workflow.state.session_id == before and _journal(panel) == journal
+        # the page's own fetches carry its own origin, by any loopback name
+        port = own.rsplit(":", 1)[1]
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}"):
+            headers = {"Host": host, "Origin": f"http://{host}"}
+            async with http.post(
+                panel.url + "api/command", json={"name": "Reset", "attributes": {}}, headers=headers
+            ) as r:
+                assert r.status == 200 and (await r.json())["ok"]
+    assert panel.workflow.state.session_id != before
+
+
+def test_a_panel_on_a_network_address_answers_to_addresses_and_configured_names() -> None:
+    loopback = RequestRules("127.0.0.1")
+    assert loopback.host_refusal("127.0.0.1:18946") is None and loopback.host_refusal("[::1]:18946") is None
+    assert loopback.host_refusal("LOCALHOST") is None
+    assert loopback.host_refusal("192.168.4.20:18946") is not None
+    config = config_from_mapping({"panel": {"host": "0.0.0.0", "host_names": ["cart-01"]}}, Path("."))
+    wide = RequestRules(config.panel.host, config.panel_host_names)
+    for host in ("192.168.4.20:18946", "[fd00::5]:18946", "cart-01:18946", "Cart-01.", "localhost"):
+        assert wide.host_refusal(host) is None, host
+    refusal = wide.host_refusal("evil.example:18946")
+    assert refusal is not None and "panel.host_names" in refusal and "cart-01" in refusal
+    with pytest.raises(ConfigError, match=r"panel\.host_names"):
+        config_from_mapping({"panel": {"host_names": "cart-01"}}, Path("."))
 
 
 async def test_session_files_are_served_and_nothing_else(panel: PanelServer) -> None:

@@ -34,9 +34,10 @@ from aiohttp import web
 
 from protocols.access import AccessPolicy, take_secret
 from registration_service.commands import COMMANDS, READ_ONLY, execute
-from registration_service.io.mesh import ply_text
+from registration_service.io.mesh import SUPPORTED_SUFFIXES, ply_text
 from registration_service.panel.access import RequestRules, new_token
 from registration_service.panel.state import SESSION_FILE_SUFFIXES, panel_state
+from registration_service.workflow import CommandFailed
 
 if TYPE_CHECKING:
     from registration_service.workflow import Workflow
@@ -47,6 +48,8 @@ Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 LIVE_INTERVAL_S = 0.2
 COOKIE = "navreg_panel"
 MAX_BODY_BYTES = 64 * 1024
+MODEL_SUFFIXES = SUPPORTED_SUFFIXES
+PLAN_SUFFIXES = (".mrk.json", ".fcsv")
 STATIC_TYPES = {
     ".js": "text/javascript",
     ".css": "text/css",
@@ -222,40 +225,35 @@ class PanelServer:
         response.set_cookie(COOKIE, token, httponly=True, samesite="Strict")
         return response
 
-    def input_directories(self) -> list[Path]:
-        """Where the model and plan may be chosen from: the folders of the inputs in use and of the configured
-        ones (``SetModel``/``SetPlannedLandmarks`` apply the service's own file rules on top)."""
-        state = self.workflow.state
-        config = self.workflow.config
-        candidates = [config.model_file, config.planned_landmarks_file]
-        candidates += [
-            Path(state.model.source) if state.model else None,
-            Path(state.planned.source) if state.planned else None,
-        ]
-        folders: list[Path] = []
-        for path in candidates:
-            if path is not None and path.parent.is_dir() and path.parent not in folders:
-                folders.append(path.parent)
-        if self.workflow.session is not None:
-            folders.append(Path(self.workflow.session.folder).parent)
-        return folders
-
-    async def _inputs(self, request: web.Request) -> web.Response:
+    def input_choices(self) -> tuple[list[str], list[str]]:
+        """(model files, plan files) the panel offers: those in ``access.file_directories`` (as the config
+        resolves them) that ``SetModel``/``SetPlannedLandmarks`` accept (``Workflow.input_file``, which also
+        drops links that lead out of those folders); the file in use first."""
         models: list[str] = []
         plans: list[str] = []
+        for folder in self.workflow.config.file_directories:
+            with contextlib.suppress(OSError):
+                for path in sorted(folder.iterdir()):
+                    name = path.name.lower()
+                    if name.endswith(MODEL_SUFFIXES) and name != "phantom.ply":
+                        found, what = models, "model"
+                    elif name.endswith(PLAN_SUFFIXES) and not name.startswith(("collected", "surface")):
+                        found, what = plans, "planned landmarks"
+                    else:
+                        continue
+                    try:
+                        found.append(str(self.workflow.input_file(str(path), what)))
+                    except CommandFailed:
+                        continue
         state = self.workflow.state
-        for folder in self.input_directories():
-            for path in sorted(folder.glob("*")):
-                name = path.name.lower()
-                if name.endswith((".stl", ".ply", ".obj", ".vtk", ".vtp")) and path.name != "phantom.ply":
-                    models.append(str(path))
-                elif name.endswith((".mrk.json", ".fcsv")) and not name.startswith(("collected", "surface")):
-                    plans.append(str(path))
-        current_model = state.model.source if state.model else None
-        current_plan = state.planned.source if state.planned else None
-        return web.json_response(
-            {"models": _first(_unique(models), current_model), "plans": _first(_unique(plans), current_plan)}
+        return (
+            _first(_unique(models), state.model.source if state.model else None),
+            _first(_unique(plans), state.planned.source if state.planned else None),
         )
+
+    async def _inputs(self, request: web.Request) -> web.Response:
+        models, plans = self.input_choices()
+        return web.json_response({"models": models, "plans": plans})
 
     async def _model(self, request: web.Request) -> web.Response:
         model = self.workflow.state.model

@@ -1,11 +1,12 @@
 """The panel's HTTP side in the service's own loop, with the service's own AccessPolicy (a secret file): the
 snapshot, commands through the one command layer and journal, the access rule (127.0.0.2 stands in for a
-remote browser), the secret entered once, forged requests refused, the files."""
+remote browser), the secret entered once, forged requests refused, the input lists, the files."""
 
 from __future__ import annotations
 
 import json
 import logging
+import shutil
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -17,12 +18,14 @@ import pytest
 from protocols.access import AccessPolicy
 from registration_service.config import (
     BUNDLED_FEMUR,
+    AccessSettings,
     ConfigError,
     Endpoint,
     ServiceConfig,
     config_from_mapping,
 )
 from registration_service.io.mesh import load_mesh
+from registration_service.io.points import write_markups_json
 from registration_service.panel.access import RequestRules
 from registration_service.panel.server import PanelServer
 from registration_service.poses import PoseBook
@@ -203,6 +206,47 @@ def test_a_panel_on_a_network_address_answers_to_addresses_and_configured_names(
     assert refusal is not None and "panel.host_names" in refusal and "cart-01" in refusal
     with pytest.raises(ConfigError, match=r"panel\.host_names"):
         config_from_mapping({"panel": {"host_names": "cart-01"}}, Path("."))
+
+
+@pytest.fixture
+async def confined_panel(tmp_path: Path) -> AsyncIterator[PanelServer]:
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    shutil.copy(BUNDLED_FEMUR, inputs / "Femur.ply")
+    shutil.copy(BUNDLED_FEMUR, outside / "Outside.ply")
+    (inputs / "Linked.ply").symlink_to(outside / "Outside.ply")
+    points = load_mesh(BUNDLED_FEMUR).vertices[:4]
+    write_markups_json(inputs / "Plan.mrk.json", ["A", "B", "C", "D"], points, name="Plan")
+    write_markups_json(outside / "OutsidePlan.mrk.json", ["A", "B", "C", "D"], points, name="Plan")
+    (inputs / "notes.txt").write_text("not an input")
+    config = ServiceConfig(
+        session_dir=tmp_path / "sessions",
+        panel=Endpoint("127.0.0.1", 0),
+        access=AccessSettings(file_directories=(inputs,)),
+    )
+    async for server in _serve(tmp_path, config):
+        yield server
+
+
+async def test_input_lists_are_the_files_setmodel_may_read(
+    confined_panel: PanelServer, tmp_path: Path
+) -> None:
+    inputs = (tmp_path / "inputs").resolve()
+    async with aiohttp.ClientSession() as http:
+        async with http.get(confined_panel.url + "api/inputs") as r:
+            choices = await r.json()
+        # not the configured model's folder, not a link out of the folder, not the folders of other inputs
+        assert choices == {"models": [str(inputs / "Femur.ply")], "plans": [str(inputs / "Plan.mrk.json")]}
+        status, reply = await _command(http, confined_panel, "SetModel", File=choices["models"][0])
+        assert status == 200 and reply["ok"], reply
+        status, reply = await _command(http, confined_panel, "SetPlannedLandmarks", File=choices["plans"][0])
+        assert status == 200 and reply["ok"], reply
+        status, reply = await _command(http, confined_panel, "SetModel", File=str(inputs / "Linked.ply"))
+        assert not reply["ok"] and "not in a folder" in reply["message"]
+        async with http.get(confined_panel.url + "api/inputs") as r:
+            assert (await r.json())["models"][0] == str(inputs / "Femur.ply")
 
 
 async def test_session_files_are_served_and_nothing_else(panel: PanelServer) -> None:

@@ -206,7 +206,7 @@ async def test_commands_both_forms_and_collection_over_the_wire(harness: Harness
         await wait_until(
             lambda: any(m.type == "TRANSFORM" and m.device_name == "ReferenceToRas" for m in late)
         )
-        got = next(m for m in late if m.type == "TRANSFORM")
+        got = next(m for m in late if m.type == "TRANSFORM" and m.device_name == "ReferenceToRas")
         assert got.header_version == 2 and "RegistrationRMS" in got.metadata
     finally:
         await second.close()

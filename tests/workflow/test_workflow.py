@@ -537,6 +537,7 @@ async def test_session_files_are_written_off_the_loop(
         written.append(len(state.planned.labels) if state.planned else 0)
         return real(folder, state, report)
 
+    await workflow.outputs_written()  # the files of the opened session are out before the write is held
     monkeypatch.setattr(outputs, "write_session_outputs", held)
     for count in (3, 4, 5):  # the first write is held; the next two queue, and only the newest is kept
         plan = write_plan(tmp_path / f"plan{count}.csv", spread_points(femur_vertices, count))

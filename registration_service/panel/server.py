@@ -1,15 +1,19 @@
 """The workflow panel's HTTP server (aiohttp), in the registration service's own event loop.
 
 Routes:
-- ``GET /``: the page; ``GET /static/…``: its script and style (built from ``panel/web`` by the Makefile).
+- ``GET /``: the page; ``GET /static/…``: its script and style (built from ``panel/src`` by the Makefile).
 - ``GET /api/state``: the panel snapshot (``state.panel_state``); ``GET /api/events``: the same, live, as
   server-sent events (on every change and a few times a second for the tools and the stylus tip).
 - ``POST /api/command`` ``{"name": ..., "attributes": {...}}``: runs the command through
   ``registration_service.commands.execute``, the implementation and journal OpenIGTLink commands use; the
-  reply is ``{"ok", "message", "metadata"}``. Refused when the access policy refuses the client (HTTP 403,
-  with the reason).
+  reply is ``{"ok", "message", "metadata"}``. A command that is not read-only (``commands.READ_ONLY``) is
+  refused when the service's ``AccessPolicy`` refuses the client (HTTP 403, with the reason); a ``Secret``
+  attribute is taken out first (never logged) and presented to the policy, as on OpenIGTLink.
 - ``POST /api/login`` ``{"secret": ...}``: a remote browser presents the secret once and gets a session
   cookie that stands for it.
+- Every request must name the panel in ``Host`` and every POST be JSON from the panel's own page
+  (``panel/access.py``: forged cross-site requests and DNS rebinding), else HTTP 403 with the reason.
+  ``/api/events`` only streams out (it takes no commands).
 - ``GET /api/model``: the model's vertices and triangles (RAS mm) for the 3D view; ``GET /model.ply``: the
   same model as a PLY declaring ``SPACE=RAS``, which 3D Slicer loads where the service has it.
 - ``GET /files/{name}``: a file of the current session (the report, the error table, the transform, …).
@@ -21,24 +25,31 @@ import asyncio
 import contextlib
 import json
 import logging
+from collections.abc import Awaitable, Callable
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from aiohttp import web
 
-from registration_service.commands import COMMANDS, execute
-from registration_service.panel.access import LoopbackPolicy, Policy, new_token
+from protocols.access import AccessPolicy, take_secret
+from registration_service.commands import COMMANDS, READ_ONLY, execute
+from registration_service.io.mesh import SUPPORTED_SUFFIXES, ply_text
+from registration_service.panel.access import RequestRules, new_token
 from registration_service.panel.state import SESSION_FILE_SUFFIXES, panel_state
+from registration_service.workflow import CommandFailed
 
 if TYPE_CHECKING:
     from registration_service.workflow import Workflow
 
 logger = logging.getLogger(__name__)
+Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 
 LIVE_INTERVAL_S = 0.2
 COOKIE = "navreg_panel"
 MAX_BODY_BYTES = 64 * 1024
+MODEL_SUFFIXES = SUPPORTED_SUFFIXES
+PLAN_SUFFIXES = (".mrk.json", ".fcsv")
 STATIC_TYPES = {
     ".js": "text/javascript",
     ".css": "text/css",
@@ -52,11 +63,12 @@ def static_dir() -> Path:
 
 
 class PanelServer:
-    def __init__(self, workflow: Workflow, host: str, port: int, policy: Policy | None = None) -> None:
+    def __init__(self, workflow: Workflow, host: str, port: int, policy: AccessPolicy | None = None) -> None:
         self.workflow = workflow
         self.host = host
         self.port = port
-        self.policy: Policy = policy or LoopbackPolicy()
+        self.policy = policy if policy is not None else AccessPolicy()
+        self.rules = RequestRules(host, workflow.config.panel_host_names)
         self._tokens: set[str] = set()
         self._changed = asyncio.Event()
         self._runner: web.AppRunner | None = None
@@ -70,7 +82,7 @@ class PanelServer:
         return f"http://{host}:{self._site_port}/"
 
     async def start(self) -> None:
-        app = web.Application(client_max_size=MAX_BODY_BYTES)
+        app = web.Application(client_max_size=MAX_BODY_BYTES, middlewares=[self._guard])
         app.add_routes(
             [
                 web.get("/", self._index),
@@ -108,12 +120,27 @@ class PanelServer:
         self._changed.set()
 
     # -- access ----------------------------------------------------------------------------------
-    def _refusal(self, request: web.Request) -> str | None:
-        address = request.remote or ""
+    @web.middleware
+    async def _guard(self, request: web.Request, handler: Handler) -> web.StreamResponse:
+        """Refuse (403, nothing done) a request for another host, or a POST not sent by the panel's page."""
+        refusal = self.rules.host_refusal(request.host)
+        if refusal is None and request.method == "POST":
+            refusal = self.rules.post_refusal(
+                request.content_type, request.headers.get("Origin"), request.scheme, request.host
+            )
+        if refusal is not None:
+            logger.warning(
+                "panel: %s %s from %s refused: %s", request.method, request.path, request.remote, refusal
+            )
+            return web.json_response({"ok": False, "message": refusal, "metadata": {}}, status=403)
+        return await handler(request)
+
+    def _refusal(self, request: web.Request, secret: str | None = None) -> str | None:
+        """None when this client may change state: a logged-in browser, else the service's access rule."""
         token = request.cookies.get(COOKIE)
         if token is not None and token in self._tokens:
             return None
-        return self.policy.refusal(address, None)
+        return self.policy.refusal(request.remote or "", secret)
 
     # -- routes ----------------------------------------------------------------------------------
     async def _index(self, request: web.Request) -> web.StreamResponse:
@@ -170,13 +197,13 @@ class PanelServer:
             return web.json_response(
                 {"ok": False, "message": 'expected {"name": "...", "attributes": {...}}'}, status=400
             )
-        text_attributes = {str(k): str(v) for k, v in attributes.items()}
-        read_only = name in ("GetStatus", "GetReport")
-        refusal = None if read_only else self._refusal(request)
+        text_attributes, secret = take_secret({str(k): str(v) for k, v in attributes.items()})
+        # a wrong secret is refused even on a read-only command, as on OpenIGTLink (protocols.access)
+        refusal = None if name in READ_ONLY and secret is None else self._refusal(request, secret)
         if refusal is not None:
             logger.warning("panel: %s from %s refused: %s", name, request.remote, refusal)
             return web.json_response(
-                {"ok": False, "message": f"{name} refused: {refusal}", "metadata": {}}, status=403
+                {"ok": False, "message": f"{name} {refusal}", "metadata": {}}, status=403
             )
         logger.info("panel: %s %s from %s", name, text_attributes, request.remote)
         reply = await execute(self.workflow, name, text_attributes)
@@ -198,40 +225,35 @@ class PanelServer:
         response.set_cookie(COOKIE, token, httponly=True, samesite="Strict")
         return response
 
-    def input_directories(self) -> list[Path]:
-        """Where the model and plan may be chosen from: the folders of the inputs in use and of the configured
-        ones (``SetModel``/``SetPlannedLandmarks`` apply the service's own file rules on top)."""
-        state = self.workflow.state
-        config = self.workflow.config
-        candidates = [config.model_file, config.planned_landmarks_file]
-        candidates += [
-            Path(state.model.source) if state.model else None,
-            Path(state.planned.source) if state.planned else None,
-        ]
-        folders: list[Path] = []
-        for path in candidates:
-            if path is not None and path.parent.is_dir() and path.parent not in folders:
-                folders.append(path.parent)
-        if self.workflow.session is not None:
-            folders.append(Path(self.workflow.session.folder).parent)
-        return folders
-
-    async def _inputs(self, request: web.Request) -> web.Response:
+    def input_choices(self) -> tuple[list[str], list[str]]:
+        """(model files, plan files) the panel offers: those in ``access.file_directories`` (as the config
+        resolves them) that ``SetModel``/``SetPlannedLandmarks`` accept (``Workflow.input_file``, which also
+        drops links that lead out of those folders); the file in use first."""
         models: list[str] = []
         plans: list[str] = []
+        for folder in self.workflow.config.file_directories:
+            with contextlib.suppress(OSError):
+                for path in sorted(folder.iterdir()):
+                    name = path.name.lower()
+                    if name.endswith(MODEL_SUFFIXES) and name != "phantom.ply":
+                        found, what = models, "model"
+                    elif name.endswith(PLAN_SUFFIXES) and not name.startswith(("collected", "surface")):
+                        found, what = plans, "planned landmarks"
+                    else:
+                        continue
+                    try:
+                        found.append(str(self.workflow.input_file(str(path), what)))
+                    except CommandFailed:
+                        continue
         state = self.workflow.state
-        for folder in self.input_directories():
-            for path in sorted(folder.glob("*")):
-                name = path.name.lower()
-                if name.endswith((".stl", ".ply", ".obj", ".vtk", ".vtp")) and path.name != "phantom.ply":
-                    models.append(str(path))
-                elif name.endswith((".mrk.json", ".fcsv")) and not name.startswith(("collected", "surface")):
-                    plans.append(str(path))
-        current_model = state.model.source if state.model else None
-        current_plan = state.planned.source if state.planned else None
-        return web.json_response(
-            {"models": _first(_unique(models), current_model), "plans": _first(_unique(plans), current_plan)}
+        return (
+            _first(_unique(models), state.model.source if state.model else None),
+            _first(_unique(plans), state.planned.source if state.planned else None),
         )
+
+    async def _inputs(self, request: web.Request) -> web.Response:
+        models, plans = self.input_choices()
+        return web.json_response({"models": models, "plans": plans})
 
     async def _model(self, request: web.Request) -> web.Response:
         model = self.workflow.state.model
@@ -275,18 +297,6 @@ def _first(items: list[str], current: str | None) -> list[str]:
     if current and current in items:
         return [current, *[i for i in items if i != current]]
     return items
-
-
-def ply_text(vertices: Any, triangles: Any) -> str:
-    """An ASCII PLY of a RAS model, declared as 3D Slicer reads it (``comment SPACE=RAS``)."""
-    header = (
-        "ply\nformat ascii 1.0\ncomment SPACE=RAS\n"
-        f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    rows = [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
-    rows += [f"3 {a} {b} {c}" for a, b, c in triangles]
-    return header + "\n".join(rows) + "\n"
 
 
 def _dumps(data: Any) -> str:

@@ -79,9 +79,14 @@ class CommandParseError(IgtlError):
 
 def is_command_message(msg: Message) -> bool:
     """True for a v3 COMMAND or a legacy STRING whose device name starts with ``CMD`` before any ``_``."""
-    if msg.type == "COMMAND":
+    return is_command_type(msg.type, msg.device_name)
+
+
+def is_command_type(type_name: str, device_name: str) -> bool:
+    """:func:`is_command_message` from a header's type and device name alone (before the body is read)."""
+    if type_name == "COMMAND":
         return True
-    return msg.type == "STRING" and msg.device_name.split("_", 1)[0].upper() == "CMD"
+    return type_name == "STRING" and device_name.split("_", 1)[0].upper() == "CMD"
 
 
 _XML_FORBIDDEN = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff]")
@@ -342,6 +347,7 @@ __all__ = [
     "build_command_xml",
     "build_reply",
     "is_command_message",
+    "is_command_type",
     "legacy_command_id",
     "parse_command_reply",
     "parse_command_request",

@@ -15,7 +15,9 @@ Input is bounded so that no client can hold the event loop (and the device poll 
 
 * bytes are only framed as they arrive (:class:`~protocols.igtl.framing.MessageFramer`): a message whose
   header declares more than its type's limit, or that ``admission`` refuses (e.g. an input from a client
-  not allowed to change state), is answered and its body dropped unread;
+  not allowed to change state), is answered and its body dropped unread; ``admission`` sees
+  :attr:`ClientConnection.commands_pending`, so it can leave to the handler a message that a command
+  ahead of it may still decide (messages are handled in the order they were sent);
 * framed messages wait in the client's queue; past ``max_queued_messages`` or ``max_queued_bytes`` the
   server stops reading that socket (TCP then slows the sender) until the queue drains;
 * one worker task per client checks and decodes one message per turn of the event loop, in order; a body
@@ -61,6 +63,7 @@ from protocols.igtl.commands import (
     DuplicateFilter,
     build_reply,
     is_command_message,
+    is_command_type,
     parse_command_request,
     refusal_reply,
 )
@@ -123,14 +126,15 @@ class ClientConnection(asyncio.Protocol):
         self.address = ""
         #: True once this connection presented the right shared secret (protocols.access).
         self.authenticated = False
+        #: Commands framed from this client and not yet handled (what they do is not known yet).
+        self.commands_pending = 0
         #: 1 until the client sends any v2 message, then 2 (§1.5).
         self.header_version = server.min_header_version
         self.closed = False
         self.messages_received = 0
         self.stream_dropped = 0
         self._transport: asyncio.Transport | None = None
-        admit = None if server.admission is None else (lambda header: server.admission(self, header))  # type: ignore[misc]
-        self._framer = MessageFramer(server.limits, admit, MAX_DROPPED_BODY)
+        self._framer = MessageFramer(server.limits, self._admit, MAX_DROPPED_BODY)
         self._staged: list[bytes] = []
         self._reliable: deque[bytes] = deque()
         self._reliable_bytes = 0
@@ -326,6 +330,14 @@ class ClientConnection(asyncio.Protocol):
 
     # ---------------------------------------------------------------- incoming messages
 
+    def _admit(self, header: Header) -> str | None:
+        """The server's admission of one complete header (in stream order); counts the commands admitted."""
+        admission = self._server.admission
+        reason = None if admission is None else admission(self, header)
+        if reason is None and is_command_type(header.type, header.device_name):
+            self.commands_pending += 1
+        return reason
+
     async def _run_worker(self) -> None:
         server = self._server
         if server.on_connect is not None:
@@ -354,6 +366,7 @@ class ClientConnection(asyncio.Protocol):
             ):
                 self._resume_reading()
             large = isinstance(item, Framed) and len(item.body) > server.offload_bytes
+            command = isinstance(item, Framed) and is_command_type(item.header.type, item.header.device_name)
             try:
                 if isinstance(item, Refused):
                     self._answer_refusal(item)
@@ -365,6 +378,9 @@ class ClientConnection(asyncio.Protocol):
                 logger.exception(
                     "handling %s %r from %s failed", item.header.type, item.header.device_name, self.peer
                 )
+            finally:
+                if command:
+                    self.commands_pending -= 1
             # Not kept while waiting for the next message: a large body must not outlive its handling.
             del item
             if large:

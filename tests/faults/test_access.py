@@ -21,7 +21,9 @@ from protocols.igtl.codec import (
     StatusBody,
     StringBody,
     TransformBody,
+    encode_message,
 )
+from protocols.igtl.commands import build_command_message, parse_command_reply, reply_key
 from registration_service.commands import COMMANDS, READ_ONLY
 from registration_service.config import BUNDLED_FEMUR
 from registration_service.io.mesh import load_mesh
@@ -132,16 +134,48 @@ def test_a_loopback_client_needs_no_configuration(stack: Stack) -> None:
         assert ok, text
 
 
-def test_the_secret_and_allowed_networks_open_state_changes(tmp_path: Path) -> None:
-    secret_file = tmp_path / "secret"
+@pytest.fixture
+def secret_stack(tmp_path: Path) -> Iterator[Stack]:
+    work = tmp_path
+    secret_file = work / "secret"
     secret_file.write_text(SECRET + "\n")
     secret_file.chmod(0o600)
-    stack = Stack(
-        tmp_path / "stack",
+    s = Stack(
+        work / "stack",
         link="tcp",
         tracker_args=["--secret-file", str(secret_file)],
         registration_args=["--secret-file", str(secret_file), "--allow", "127.0.0.3/32"],
     )
+    yield s
+    s.close()
+
+
+def test_an_input_right_behind_the_secret_command_is_admitted_in_order(secret_stack: Stack) -> None:
+    """The secret command and the POINT in one write, the POINT sent before the command's reply: access
+    follows message order, so the input is judged after the command that authenticated the connection."""
+    for secret, accepted in (("guess", False), (SECRET, True)):
+        with IgtlPeer(secret_stack.registration_port, source=REMOTE) as remote:
+            command = build_command_message(
+                "SelectTools", {"Pointer": "StylusToReference", "Secret": secret}, 7
+            )
+            remote.received.clear()
+            remote.send(encode_message(command) + encode_message(_plan_message()))
+            reply = remote.wait_for(lambda m: reply_key(m) == ("v3", 7), 15)
+            assert reply is not None, "no reply to the command"
+            _, result = parse_command_reply(reply)
+            assert result.ok is accepted, result
+            status = remote.wait_for(lambda m: m.type == "STATUS" and m.device_name == "PlannedLandmarks", 15)
+            assert status is not None and isinstance(status.body, StatusBody), "no STATUS for the POINT"
+            if accepted:
+                assert status.body.code == 1, status.body
+            else:
+                assert status.body.code == 5 and "may not change state" in status.body.text, status.body
+            # A later input on the same connection is judged the same way.
+            assert _answer(remote, _plan_message()).code == (1 if accepted else 5)
+
+
+def test_the_secret_and_allowed_networks_open_state_changes(secret_stack: Stack) -> None:
+    stack = secret_stack
     try:
         with IgtlPeer(stack.registration_port, source=REMOTE) as remote:
             ok, text, _, _ = remote.command(
@@ -174,7 +208,7 @@ def test_the_secret_and_allowed_networks_open_state_changes(tmp_path: Path) -> N
             )
             assert ok, text
     finally:
-        stack.close()
+        stack.close()  # every file is complete once the processes stopped
     written = [stack.tracker.log(), stack.registration.log()] if stack.tracker and stack.registration else []
     written += [
         p.read_text(errors="replace") for p in stack.sessions.rglob("*") if p.is_file() and p.suffix != ".npz"

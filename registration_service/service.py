@@ -270,8 +270,13 @@ class RegistrationService:
         async with self.workflow.lock:
             try:
                 outcome = await apply()
-            except CommandFailed as exc:
-                text = f"{msg.type} {msg.device_name!r} refused, nothing changed: {exc}"
+            except Exception as exc:
+                if isinstance(exc, CommandFailed):
+                    reason = str(exc)
+                else:  # a defect: still answered, as a command's is ("internal error")
+                    logger.exception("%s %r from %s failed", msg.type, msg.device_name, client.peer)
+                    reason = f"internal error: {type(exc).__name__}: {exc}"
+                text = f"{msg.type} {msg.device_name!r} refused, nothing changed: {reason}"
                 logger.error("%s", text)
                 with contextlib.suppress(CommandFailed):
                     self.workflow.record_input_warning(text)

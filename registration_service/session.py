@@ -8,6 +8,7 @@ the record that names it.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import os
@@ -303,16 +304,30 @@ class Session:
         self.state = trial
 
     def write_side_file(self, stem: str, **arrays: np.ndarray) -> str:
-        """Durably write arrays to ``<stem>-<n>.npz`` in the session folder; returns its name."""
+        """Durably write arrays to ``<stem>-<n>.npz`` in the session folder; returns its name.
+
+        Raises OSError when it cannot be written (a full disk, a folder that cannot be written); nothing of
+        it is then left behind.
+        """
         name = f"{stem}-{self.state.records:05d}-{secrets.token_hex(2)}.npz"
         tmp = self.folder / (name + ".tmp")
-        with open(tmp, "wb") as handle:
-            np.savez(handle, **arrays)  # type: ignore[arg-type]
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, self.folder / name)
-        fsync_dir(self.folder)  # the rename must be durable before a journal record names the file
+        try:
+            with open(tmp, "wb") as handle:
+                np.savez(handle, **arrays)  # type: ignore[arg-type]
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(tmp, self.folder / name)
+            fsync_dir(self.folder)  # the rename must be durable before a journal record names the file
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            raise
         return name
+
+    def remove_side_file(self, name: str) -> None:
+        """Remove a side file no journal record names (its record could not be written)."""
+        with contextlib.suppress(OSError):
+            (self.folder / name).unlink(missing_ok=True)
 
     def close(self, finished: bool) -> None:
         if finished and not self.state.closed:

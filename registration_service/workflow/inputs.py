@@ -205,17 +205,24 @@ class InputSteps(WorkflowBase):
         assert self.session is not None
         if self._sampling_min_distance is not None or self._pivot is not None:
             raise CommandFailed("stop surface sampling / pivot calibration before changing the model")
-        name = self.session.write_side_file("model", vertices=v, triangles=t)
-        self._commit(
-            {
-                "type": "model_set",
-                "source": source,
-                "file": name,
-                "vertices": len(v),
-                "triangles": len(t),
-                "prepare_ms": model.prepare_ms,
-            }
-        )
+        try:
+            name = self.session.write_side_file("model", vertices=v, triangles=t)
+        except OSError as exc:
+            raise CommandFailed(f"could not save the model in the session folder: {exc}") from exc
+        try:
+            self._commit(
+                {
+                    "type": "model_set",
+                    "source": source,
+                    "file": name,
+                    "vertices": len(v),
+                    "triangles": len(t),
+                    "prepare_ms": model.prepare_ms,
+                }
+            )
+        except CommandFailed:
+            self.session.remove_side_file(name)
+            raise
         self._prepared = (id(self.state.model), prepared)
         self._write_outputs()
         self._outputs_changed()

@@ -1,6 +1,6 @@
 """Every rejected message gets a reply with the reason, and bad input changes nothing: non-UTF-8 command text,
-NaN/inf and absurd coordinates, malformed attribute values, unknown attributes, and a Reset whose journal
-record cannot be written. Real processes throughout.
+NaN/inf and absurd coordinates, malformed attribute values, unknown attributes, and a Reset or a model whose
+journal record or file cannot be written. Real processes throughout.
 """
 
 from __future__ import annotations
@@ -11,11 +11,14 @@ import struct
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.faults.harness import IgtlPeer, Stack, command_content, raw_message
-from protocols.igtl.codec import StatusBody
+from protocols.igtl.codec import Message, PolyDataBody, StatusBody, encode_message
 from protocols.igtl.commands import reply_key
+from registration_service.config import BUNDLED_FEMUR
+from registration_service.io.mesh import load_mesh
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -157,3 +160,40 @@ def test_reset_is_refused_when_its_journal_record_cannot_be_written(stack: Stack
         assert ok, text
         assert meta["PreviousSession"] == before["Session"]
         assert journal.read_bytes().rstrip().endswith(b'"type":"session_closed"}')
+
+
+def test_a_model_is_answered_when_its_side_file_cannot_be_written(stack: Stack) -> None:
+    """POLYDATA Model while the session folder cannot take the model's file: a STATUS with the reason, the
+    model and journal unchanged, no partial file left; the same model is accepted once the folder can be
+    written again."""
+    assert stack.registration is not None
+    pid = stack.registration.pid
+    mesh = load_mesh(BUNDLED_FEMUR)
+    vertices = np.asarray(mesh.vertices) + np.array([2.0, -1.0, 4.0])
+    model = Message(
+        "POLYDATA", "Model", PolyDataBody(vertices, polygons=np.asarray(mesh.triangles)), header_version=2
+    )
+    with IgtlPeer(stack.registration_port) as slicer:
+        before = slicer.command("GetStatus")[2]
+        folder = Path(before["SessionDir"])
+        journal = folder / "journal.jsonl"
+        content = journal.read_bytes()
+        files = sorted(p.name for p in folder.iterdir())
+        _, hard = resource.prlimit(pid, resource.RLIMIT_FSIZE)
+        resource.prlimit(pid, resource.RLIMIT_FSIZE, (max(len(content), 1), hard))
+        try:
+            status = _status_after(slicer, encode_message(model), "Model")
+        finally:
+            resource.prlimit(pid, resource.RLIMIT_FSIZE, (hard, hard))
+        assert status.code != 1 and status.error_name == "InputRejected", status
+        assert "nothing changed" in status.text and "could not save the model" in status.text, status.text
+        after = slicer.command("GetStatus")[2]
+        assert after["Model"] == before["Model"] and after["Session"] == before["Session"]
+        assert journal.read_bytes()[: len(content)] == content
+        assert b'"model_set"' not in journal.read_bytes()[len(content) :]
+        left = sorted(p.name for p in folder.iterdir())
+        assert not [name for name in left if name.endswith(".tmp")], left
+        assert [n for n in left if n.startswith("model-")] == [n for n in files if n.startswith("model-")]
+        status = _status_after(slicer, encode_message(model), "Model")
+        assert status.code == 1, status
+        assert slicer.command("GetStatus")[2]["Model"] == "POLYDATA Model"

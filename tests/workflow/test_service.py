@@ -162,6 +162,29 @@ async def test_point_and_polydata_inputs_validated(harness: Harness) -> None:
     assert workflow.state.model is not None and len(workflow.state.model.triangles) == len(mesh.triangles)
 
 
+async def test_an_input_whose_handling_fails_unexpectedly_is_still_answered(
+    harness: Harness, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A defect while applying an input (here: the plan step raising) is answered with a STATUS, not silence."""
+    workflow = harness.service.workflow
+
+    def broken(*args: object) -> None:
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(workflow, "set_planned", broken)
+    body = PointBody(tuple(PointElement(f"P{i}", (i * 10.0, 0.0, 5.0 * i * i)) for i in range(4)))
+    await harness.client.send(Message("POINT", "PlannedLandmarks", body, header_version=2))
+    await wait_until(
+        lambda: any(m.type == "STATUS" and m.device_name == "PlannedLandmarks" for m in harness.received)
+    )
+    status = next(m for m in harness.received if m.type == "STATUS" and m.device_name == "PlannedLandmarks")
+    assert status.body.code == 10 and status.body.error_name == "InputRejected"  # type: ignore[union-attr]
+    assert "internal error" in status.body.text and "ZeroDivisionError" in status.body.text  # type: ignore[union-attr]
+    assert workflow.state.planned is None
+    ok, _, _ = await harness.command("GetStatus")  # the connection goes on
+    assert ok
+
+
 async def test_commands_both_forms_and_collection_over_the_wire(harness: Harness) -> None:
     ok, message, meta = await harness.command("GetStatus")
     assert ok and meta["Step"] in ("setup", "ready_to_collect")

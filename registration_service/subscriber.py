@@ -2,6 +2,11 @@
 
 The client says hello at header v2 on connect (as Slicer does, openigtlink-plus §1.5) so that
 tracker-server sends ``TransformStatus``/``TransformValid``; it reconnects with capped back-off.
+
+A connection is not a subscription: a frozen tracker-server (paused container, wedged loop, a peer gone
+without a reset) keeps its TCP connection open. tracker-server sends a STATUS keep-alive whenever it has
+sent nothing for its keep-alive interval (0.25 s, §2.1), so the stream counts as live only while some
+message arrived within :data:`STREAM_TIMEOUT_S`; a connection silent for that long is dropped and made again.
 """
 
 from __future__ import annotations
@@ -19,9 +24,12 @@ from registration_service.poses import PoseBook
 
 logger = logging.getLogger(__name__)
 
+#: The tracker stream is live while its last message (a keep-alive at least) is younger than this.
+STREAM_TIMEOUT_S = 2.0
+
 
 class TrackerSubscriber:
-    """Keeps ``poses`` up to date from the tracker stream; ``connected`` tells whether it is up."""
+    """Keeps ``poses`` up to date from the tracker stream; ``connected`` tells whether it is live."""
 
     def __init__(
         self, endpoint: Endpoint, poses: PoseBook, clock: Callable[[], float] = time.monotonic
@@ -29,8 +37,9 @@ class TrackerSubscriber:
         self.endpoint = endpoint
         self.poses = poses
         self.clock = clock
-        self.connected = False
         self.frames = 0
+        self._connected = False
+        self._last_message: float | None = None
         self.client = IgtlClient(
             endpoint.host,
             endpoint.port,
@@ -38,26 +47,35 @@ class TrackerSubscriber:
             on_connect=self._on_connect,
             on_disconnect=self._on_disconnect,
             send_v2_hello=True,
+            idle_timeout=STREAM_TIMEOUT_S,
         )
+
+    @property
+    def connected(self) -> bool:
+        """Connected and the stream live: a message arrived within :data:`STREAM_TIMEOUT_S`."""
+        last = self._last_message
+        return self._connected and last is not None and self.clock() - last <= STREAM_TIMEOUT_S
 
     async def start(self) -> None:
         await self.client.start()
 
     async def close(self) -> None:
         await self.client.close()
-        self.connected = False
+        self._connected = False
 
     def _on_connect(self) -> None:
-        self.connected = True
+        self._connected = True
+        self._last_message = None  # live once this connection delivers something
         logger.info("subscribed to tracker-server %s:%d", self.endpoint.host, self.endpoint.port)
 
     def _on_disconnect(self) -> None:
-        self.connected = False
+        self._connected = False
         logger.warning(
             "tracker-server %s:%d connection lost; reconnecting", self.endpoint.host, self.endpoint.port
         )
 
     def on_message(self, msg: Message) -> None:
+        self._last_message = self.clock()
         if msg.type != "TRANSFORM" or not isinstance(msg.body, TransformBody):
             return
         status = msg.metadata.get("TransformStatus", "OK")

@@ -127,7 +127,8 @@ class Workflow(LiveSteps, InputSteps, PivotSteps, VerificationSteps):
         problems = []
         if not self.tracker_connected():
             problems.append(
-                f"not subscribed to tracker-server {self.config.tracker.host}:{self.config.tracker.port}"
+                f"not subscribed to tracker-server {self.config.tracker.host}:{self.config.tracker.port} "
+                "(no connection, or its stream fell silent)"
             )
         problems.extend(f"configured {what} not loaded" for what in self.missing_configured_inputs())
         if problems:

@@ -235,6 +235,44 @@ def test_registration_health_needs_the_tracker_and_its_inputs(
     assert "not subscribed" in line, line
 
 
+FROZEN_UNHEALTHY_S = 10.0  # the requirement: a frozen tracker shows as unhealthy within 10 s
+
+
+def test_registration_health_needs_a_live_tracker_stream(
+    procs: Processes, venv_bin: Path, tmp_path: Path
+) -> None:
+    """A frozen tracker-server (SIGSTOP: its socket stays open, nothing is sent) makes registration-service
+    unhealthy within 10 s; after SIGCONT it is healthy again on its own."""
+    sim_port, tracker_port = free_local_port(), free_local_port()
+    start_simulator(procs, sim_port)
+    start_tracker(procs, f"socket://127.0.0.1:{sim_port}", tracker_port)
+    port = _start_service(procs, _service_config(tmp_path, None), tracker_port, tmp_path / "sessions")
+    assert "listening" in procs.first_line("registration-service")
+    check = lambda: health(venv_bin, "registration-service", port)  # noqa: E731
+    wait_for(check, 0, "registration-service healthy once subscribed")
+
+    tracker = procs.procs["tracker-server"]
+    os.killpg(tracker.pid, signal.SIGSTOP)
+    try:
+        frozen_at = time.monotonic()
+        while True:
+            code, line = check()
+            if code == 1:
+                break
+            took = time.monotonic() - frozen_at
+            assert took < FROZEN_UNHEALTHY_S, f"still healthy {took:.1f} s after the tracker froze: {line}"
+            time.sleep(0.2)
+        assert "tracker-server" in line and "silent" in line, line
+        assert time.monotonic() - frozen_at < FROZEN_UNHEALTHY_S
+        time.sleep(3.0)  # through a reconnect to the frozen process (the kernel still accepts)
+        code, line = check()
+        assert code == 1, line
+    finally:
+        os.killpg(tracker.pid, signal.SIGCONT)
+    line = wait_for(check, 0, "registration-service healthy again once the tracker runs on")
+    assert "subscribed to tracker-server" in line, line
+
+
 def test_configured_model_that_cannot_be_loaded_stops_the_service_and_the_resume_gets_it(
     procs: Processes, venv_bin: Path, tmp_path: Path
 ) -> None:

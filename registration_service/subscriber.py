@@ -6,7 +6,8 @@ tracker-server sends ``TransformStatus``/``TransformValid``; it reconnects with 
 A connection is not a subscription: a frozen tracker-server (paused container, wedged loop, a peer gone
 without a reset) keeps its TCP connection open. tracker-server sends a STATUS keep-alive whenever it has
 sent nothing for its keep-alive interval (0.25 s, §2.1), so the stream counts as live only while some
-message arrived within :data:`STREAM_TIMEOUT_S`; a connection silent for that long is dropped and made again.
+message arrived within :data:`STREAM_TIMEOUT_S`; a connection silent for :data:`RECONNECT_AFTER_S` is dropped
+and made again.
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ logger = logging.getLogger(__name__)
 
 #: The tracker stream is live while its last message (a keep-alive at least) is younger than this.
 STREAM_TIMEOUT_S = 2.0
+#: A connection silent this long is dropped and made again (longer than the health limit: an event loop
+#: held up for a moment must not cost a reconnect).
+RECONNECT_AFTER_S = 5.0
 
 
 class TrackerSubscriber:
@@ -47,7 +51,7 @@ class TrackerSubscriber:
             on_connect=self._on_connect,
             on_disconnect=self._on_disconnect,
             send_v2_hello=True,
-            idle_timeout=STREAM_TIMEOUT_S,
+            idle_timeout=RECONNECT_AFTER_S,
         )
 
     @property

@@ -71,7 +71,9 @@ class Workflow(LiveSteps, InputSteps, PivotSteps, VerificationSteps):
 
         A resumed session keeps the model and plan it journaled and gets the configured ones it lacks (a
         session left by a crash during start-up has none). Raises :class:`ConfiguredInputError` when a
-        configured input cannot be loaded; the session is then closed unfinished.
+        configured input cannot be loaded; the session is then closed unfinished. A journaled model is
+        prepared and warmed here, before the ports open, as a loaded one is: its first use (a pose callback
+        with a registration to show) must not hold the event loop.
         """
         self.session, self.resumed = self.store.open_or_create(self._defaults())
         try:
@@ -79,6 +81,11 @@ class Workflow(LiveSteps, InputSteps, PivotSteps, VerificationSteps):
         except ConfiguredInputError:
             self.close()
             raise
+        if self.state.model is not None:
+            try:
+                self.prepared_model()
+            except CommandFailed as exc:  # it was checked when journaled; say so rather than stop
+                logger.warning("the session's model cannot be prepared: %s", exc)
 
     def close(self) -> None:
         """Stop without finishing the session (it resumes on the next start); outputs are brought up to date."""

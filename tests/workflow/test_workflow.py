@@ -153,6 +153,30 @@ async def test_resume_after_restart_and_reset_keeps_old_session(
         third.close()
 
 
+async def test_a_resumed_sessions_model_is_prepared_when_it_opens(
+    config: ServiceConfig, workflow: Workflow, femur_vertices: np.ndarray
+) -> None:
+    """The journaled model of a resumed session is prepared (and warmed) by open(), not by its first use."""
+    from registration_service.workflow import base
+
+    assert workflow.state.model is not None
+    triangles = workflow.state.model.triangles
+    workflow.set_model(femur_vertices + 4.0, triangles, "POLYDATA Model")
+    workflow.close()
+    base._PREPARED_MODELS.clear()  # as in a new process
+
+    again = Workflow(config, PoseBook(0.5))
+    again.open()
+    try:
+        assert again.resumed and again.state.model is not None
+        assert again.state.model.source == "POLYDATA Model"
+        assert again._prepared is not None and again._prepared[0] == id(again.state.model)
+        assert len(base._PREPARED_MODELS) == 1
+        assert again.prepared_model() is again._prepared[1]  # the first use finds it ready
+    finally:
+        again.close()
+
+
 async def test_truncated_journal_resumes_everything_acknowledged(
     config: ServiceConfig, workflow: Workflow, stylus: Stylus, femur_vertices: np.ndarray, tmp_path: Path
 ) -> None:

@@ -124,7 +124,11 @@ async def _serve(config: ServiceConfig) -> int:
     from registration_service.service import RegistrationService
     from registration_service.workflow import ConfiguredInputError
 
-    service = RegistrationService(config)
+    try:
+        service = RegistrationService(config)
+    except ConfigError as exc:  # e.g. access.secret_file cannot be read
+        print(f"registration-service: {exc}", file=sys.stderr)
+        return 2
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -45,6 +45,22 @@ def test_service_bad_config_key_exits_2(venv_bin: Path, tmp_path: Path) -> None:
     assert done.returncode == 2 and "collection.max_spread_mm" in done.stderr
 
 
+@pytest.mark.parametrize("problem", ["missing", "empty"])
+def test_service_bad_secret_file_exits_2_with_one_line(venv_bin: Path, tmp_path: Path, problem: str) -> None:
+    secret = tmp_path / "secret"
+    if problem == "empty":
+        secret.write_text("\n")
+    done = run(
+        venv_bin / "registration-service", "--secret-file", str(secret), "--tracker", "127.0.0.1:1",
+        "--port", "0", "--panel", "127.0.0.1:0", "--session-dir", str(tmp_path / "sessions"),
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert lines[0].startswith("registration-service: ") and "secret_file" in lines[0], lines
+    assert str(secret) in lines[0] and problem.replace("missing", "cannot read") in lines[0], lines
+
+
 def test_service_port_in_use_exits_1(venv_bin: Path, tmp_path: Path) -> None:
     config = tmp_path / "no-model.yaml"
     config.write_text("model: null\n")

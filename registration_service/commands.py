@@ -144,7 +144,7 @@ async def _start_sampling(w: Workflow, a: Attributes) -> Outcome:
 
 
 async def _stop_sampling(w: Workflow, a: Attributes) -> Outcome:
-    a.only("MinDistanceMm")
+    a.only()
     return w.stop_surface_sampling()
 
 
@@ -305,7 +305,9 @@ COMMANDS: dict[str, Handler] = {
 }
 
 
-# Commands that only read the state answer at once, even while a collection waits for its window.
+#: The commands that only read the state, the one list of them: they are open to every client (access,
+#: docs/threat-model.md) and answer at once, even while a collection waits for its window. Every other
+#: command, and any command added later, changes state.
 READ_ONLY = frozenset({"GetStatus", "GetReport", "SuggestPoint"})
 
 

@@ -111,9 +111,6 @@ class AccessPolicy:
         secret = read_secret(secret_file, f"{key}.secret_file") if secret_file is not None else None
         return cls(parse_networks(allow, f"{key}.allow"), secret)
 
-    def with_allowed(self, extra: Iterable[str], key: str = "--allow") -> AccessPolicy:
-        return replace(self, allow=self.allow + parse_networks(extra, key))
-
     def address_allowed(self, address: str) -> bool:
         ip = parse_address(address)
         if ip is None:

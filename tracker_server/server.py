@@ -26,8 +26,9 @@ from tracker_server.transport import Transport, open_transport
 
 logger = logging.getLogger(__name__)
 
-#: Commands that change what the server publishes (the others only read).
-STATE_CHANGING = frozenset({"UpdateTransform", "SaveConfig"})
+#: The commands that only read (open to every client); every other command, and any command added later,
+#: counts as changing state (docs/threat-model.md), so a new one is closed until it is listed here.
+READ_ONLY = frozenset({"RequestChannelIds", "RequestDeviceIds", "GetTransform", "Version", "GetStatus"})
 #: Stream slot of the per-frame TRANSFORM bundle in each client's send queue.
 FRAME_STREAM = ("TRANSFORM", "")
 #: Healthy only while the last tracker frame is younger than this (a device that answers but whose frame
@@ -175,7 +176,7 @@ class TrackerServer:
     # --------------------------------------------------------------- commands
 
     async def _handle_command(self, request: CommandRequest, client: ClientConnection) -> CommandResult:
-        changes = request.name in STATE_CHANGING
+        changes = request.name not in READ_ONLY
         request, refusal = screen_command(self.access, client, request, changes)
         if refusal is not None:
             logger.warning("command %s from %s refused: %s", request.name, client.peer, refusal)

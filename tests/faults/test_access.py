@@ -92,6 +92,13 @@ def test_a_remote_client_streams_but_every_state_change_is_refused(stack: Stack)
                 legacy=legacy,
             )
             assert ok is False and "may not change state" in text, text
+        # The rule fails closed: a command it does not know as read-only (a future one) is refused too.
+        for legacy in (False, True):
+            ok, text, _, _ = remote.command("ResetTracker", {"Hard": "1"}, legacy=legacy)
+            assert ok is False and "may not change state" in text, text
+        for name in ("RequestChannelIds", "RequestDeviceIds", "Version"):
+            ok, text, _, _ = remote.command(name)
+            assert ok, (name, text)
 
     with IgtlPeer(stack.registration_port, source=REMOTE) as remote:
         # The current outputs are sent on connect, to anyone.
@@ -132,6 +139,11 @@ def test_a_loopback_client_needs_no_configuration(stack: Stack) -> None:
             {"TransformName": "NeedleToStylus", "TransformValue": "1 0 0 0 0 1 0 0 0 0 1 5 0 0 0 1"},
         )
         assert ok, text
+        for name in ("RequestChannelIds", "GetStatus"):
+            ok, text, _, _ = slicer.command(name)
+            assert ok, (name, text)
+        ok, text, _, _ = slicer.command("ResetTracker")  # unknown, not refused: answered as unknown
+        assert ok is False and "may not change state" not in text and "nknown" in text, text
 
 
 @pytest.fixture

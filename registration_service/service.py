@@ -60,6 +60,8 @@ LIVE_TIP_MIN_INTERVAL_S = 1.0 / 60.0  # at most one per tracker frame and never 
 STATUS_ERROR_CONFIG = 10  # OpenIGTLink STATUS code "configuration error"
 MAX_STRING_BYTES = 65535
 PUBLISH_DELAY_S = 0.1
+#: A panel that could not be served (its port taken) is tried again this often; unhealthy meanwhile.
+PANEL_RETRY_S = 5.0
 #: Message types that change the session (accepted only from clients that may change state).
 INPUT_TYPES = frozenset({"POINT", "POLYDATA"})
 #: Largest bodies accepted, by type (others: the server's default, 256 KiB); larger ones are refused from
@@ -156,24 +158,20 @@ class RegistrationService:
         self.workflow.add_guidance_listener(self._publish_suggestions)
         self.panel = PanelServer(self.workflow, config.panel.host, config.panel.port, self.access)
         self.panel_url = ""
+        #: Why the panel is not served (None while it is); a health problem.
+        self.panel_problem: str | None = None
+        self._panel_retry: asyncio.Task[None] | None = None
+        self.workflow.service_problems = lambda: [self.panel_problem] if self.panel_problem else []
 
     # -- life cycle --------------------------------------------------------------------------
     async def start(self) -> None:
         self.workflow.open()
         await self.server.start()
         await self.tracker.start()
-        try:
-            await self.panel.start()
-        except OSError as exc:
-            logger.error(
-                "workflow panel NOT served on %s:%d: %s (give --panel HOST:PORT)",
-                self.config.panel.host,
-                self.config.panel.port,
-                exc,
+        if not await self._start_panel():
+            self._panel_retry = asyncio.get_running_loop().create_task(
+                self._retry_panel(), name="panel-retry"
             )
-        else:
-            self.panel_url = self.panel.url
-            logger.info("workflow panel at %s", self.panel_url)
         state = self.workflow.state
         logger.info(
             "session %s %s in %s (step %s); tracker %s:%d",
@@ -185,9 +183,38 @@ class RegistrationService:
             self.config.tracker.port,
         )
 
+    async def _start_panel(self) -> bool:
+        """Serve the workflow panel; if its address cannot be bound the service runs on (OpenIGTLink keeps
+        working) but is unhealthy, saying why, until a retry succeeds."""
+        try:
+            await self.panel.start()
+        except OSError as exc:
+            await self.panel.close()
+            endpoint = f"{self.config.panel.host}:{self.config.panel.port}"
+            problem = f"workflow panel not served on {endpoint}: {exc.strerror or exc}"
+            if problem != self.panel_problem:
+                logger.error(
+                    "%s (retrying every %g s; --panel HOST:PORT picks another)", problem, PANEL_RETRY_S
+                )
+            self.panel_problem = problem
+            return False
+        self.panel_problem = None
+        self.panel_url = self.panel.url
+        logger.info("workflow panel at %s", self.panel_url)
+        return True
+
+    async def _retry_panel(self) -> None:
+        while True:
+            await asyncio.sleep(PANEL_RETRY_S)
+            if await self._start_panel():
+                return
+
     async def stop(self) -> None:
         if self._publish_handle is not None:
             self._publish_handle.cancel()
+        if self._panel_retry is not None:
+            self._panel_retry.cancel()
+            await asyncio.gather(self._panel_retry, return_exceptions=True)
         await self.panel.close()
         await self.tracker.close()
         await self.server.close()

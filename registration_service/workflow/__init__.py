@@ -128,7 +128,8 @@ class Workflow(LiveSteps, InputSteps, PivotSteps, VerificationSteps):
 
     # -- status and reset -------------------------------------------------------------------
     def health(self) -> tuple[bool, str]:
-        """(healthy, why): subscribed to the tracker and holding the configured model and plan."""
+        """(healthy, why): subscribed to the tracker, holding the configured model and plan, and the rest of
+        the service (its panel) up."""
         if self.session is None:
             return False, "no session open"
         problems = []
@@ -138,6 +139,7 @@ class Workflow(LiveSteps, InputSteps, PivotSteps, VerificationSteps):
                 "(no connection, or its stream fell silent)"
             )
         problems.extend(f"configured {what} not loaded" for what in self.missing_configured_inputs())
+        problems.extend(self.service_problems())
         if problems:
             return False, "; ".join(problems)
         state = self.state

@@ -57,6 +57,8 @@ class WorkflowBase:
         self._lock = asyncio.Lock()
         self._outputs = SessionOutputWriter()
         self.tracker_connected: Callable[[], bool] = lambda: False
+        #: What else of the service does not work (e.g. its panel), for the health check.
+        self.service_problems: Callable[[], list[str]] = lambda: []
 
     def _defaults(self) -> dict[str, Any]:
         tip = self.config.tip_calibration

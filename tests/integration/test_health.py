@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -205,11 +206,14 @@ def _service_config(tmp_path: Path, model: Path | None, planned: Path | None = N
     return path
 
 
-def _start_service(procs: Processes, config: Path, tracker_port: int, sessions: Path) -> int:
+def _start_service(
+    procs: Processes, config: Path, tracker_port: int, sessions: Path, panel: str = "127.0.0.1:0"
+) -> int:
     port = free_local_port()
     procs.start(
         "registration-service", "registration-service", "--config", str(config),
         "--tracker", f"127.0.0.1:{tracker_port}", "--port", str(port), "--session-dir", str(sessions),
+        "--panel", panel,
     )  # fmt: skip
     return port
 
@@ -233,6 +237,39 @@ def test_registration_health_needs_the_tracker_and_its_inputs(
     procs.kill("tracker-server")
     line = wait_for(check, 1, "registration-service unhealthy when the tracker goes away")
     assert "not subscribed" in line, line
+
+
+def test_registration_service_without_its_panel_is_unhealthy_until_it_is_served(
+    procs: Processes, venv_bin: Path, tmp_path: Path
+) -> None:
+    """The panel's port is taken: the service runs on (OpenIGTLink answers) but is unhealthy saying why, and
+    healthy once the port is free and the panel served."""
+    sim_port, tracker_port = free_local_port(), free_local_port()
+    start_simulator(procs, sim_port)
+    start_tracker(procs, f"socket://127.0.0.1:{sim_port}", tracker_port)
+    busy = socket.socket()
+    try:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        panel_port = busy.getsockname()[1]
+        config = _service_config(tmp_path, None)
+        port = _start_service(procs, config, tracker_port, tmp_path / "sessions", f"127.0.0.1:{panel_port}")
+        assert "listening" in procs.first_line("registration-service")
+        check = lambda: health(venv_bin, "registration-service", port)  # noqa: E731
+        deadline = time.monotonic() + DEADLINE_S
+        while True:  # until subscribed to the tracker: then the panel is the only thing missing
+            code, line = check()
+            assert code == 1 and f"workflow panel not served on 127.0.0.1:{panel_port}" in line, line
+            if "not subscribed" not in line:
+                break
+            assert time.monotonic() < deadline, f"never subscribed: {line}"
+            time.sleep(0.3)
+    finally:
+        busy.close()
+    line = wait_for(check, 0, "registration-service healthy once its panel is served")
+    with socket.create_connection(("127.0.0.1", panel_port), timeout=5) as http:
+        http.sendall(b"GET /api/state HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
+        assert http.recv(64).startswith(b"HTTP/1."), "the panel does not answer"
 
 
 FROZEN_UNHEALTHY_S = 10.0  # the requirement: a frozen tracker shows as unhealthy within 10 s

@@ -170,6 +170,8 @@ class Stack:
                 str(self.service_port),
                 "--session-dir",
                 str(self.sessions),
+                "--panel",
+                "127.0.0.1:0",
                 # The tests write their model and plan files here.
                 "--file-dir",
                 str(self.folder),

@@ -89,6 +89,7 @@ async def harness(config: ServiceConfig, igtl_peers: Path) -> AsyncIterator[Harn
         config,
         tracker=Endpoint("127.0.0.1", tracker.port),
         server=Endpoint("127.0.0.1", 0),
+        panel=Endpoint("127.0.0.1", 0),
         collection=replace(config.collection, timeout_s=2.0),
     )
     service = RegistrationService(service_config)

@@ -52,7 +52,7 @@ def pytest_terminal_summary(terminalreporter: Any) -> None:
 def _unavailable(reason: str) -> None:
     if os.environ.get("CI"):
         pytest.fail(f"CI is set but the compose tests cannot run: {reason}", pytrace=False)
-    pytest.skip(f"compose tests need Docker and a compose CLI: {reason}")
+    pytest.skip(f"compose test cannot run here: {reason}")
 
 
 @pytest.fixture(scope="session")

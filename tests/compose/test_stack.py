@@ -37,7 +37,7 @@ from navdemo.cart import (
 from navdemo.regctl import Regctl
 from navdemo.simcontrol import SimControl
 
-from .conftest import TERMINAL, StackFactory
+from .conftest import TERMINAL, StackFactory, _unavailable
 
 pytestmark = [pytest.mark.compose, pytest.mark.timeout(600)]
 
@@ -325,10 +325,11 @@ def ndi_rom_folder(folder: Path) -> Path:
     return folder
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="the pty must be given the dialout group (needs root)")
 def test_hardware_profile_on_a_simulated_serial_device(
     make_stack: StackFactory, venv_bin: Path, tmp_path: Path
 ) -> None:
+    if os.geteuid() != 0:
+        _unavailable("the pty must be given the dialout group (needs root)")
     with host_simulator(venv_bin) as (pty, control, sim_proc):
         stack = make_stack(
             "v1",

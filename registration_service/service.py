@@ -37,7 +37,7 @@ from protocols.igtl.codec import (
     best_text_encoding,
     status_message,
 )
-from protocols.igtl.commands import CommandRequest, CommandResult
+from protocols.igtl.commands import REFUSAL_KINDS, CommandRequest, CommandResult
 from protocols.igtl.server import ClientConnection, IgtlServer
 from registration_service.commands import COMMANDS, READ_ONLY, execute
 from registration_service.config import ConfigError, ServiceConfig
@@ -60,6 +60,8 @@ LIVE_TIP_MIN_INTERVAL_S = 1.0 / 60.0  # at most one per tracker frame and never 
 STATUS_ERROR_CONFIG = 10  # OpenIGTLink STATUS code "configuration error"
 MAX_STRING_BYTES = 65535
 PUBLISH_DELAY_S = 0.1
+#: A panel that could not be served (its port taken) is tried again this often; unhealthy meanwhile.
+PANEL_RETRY_S = 5.0
 #: Message types that change the session (accepted only from clients that may change state).
 INPUT_TYPES = frozenset({"POINT", "POLYDATA"})
 #: Largest bodies accepted, by type (others: the server's default, 256 KiB); larger ones are refused from
@@ -156,24 +158,20 @@ class RegistrationService:
         self.workflow.add_guidance_listener(self._publish_suggestions)
         self.panel = PanelServer(self.workflow, config.panel.host, config.panel.port, self.access)
         self.panel_url = ""
+        #: Why the panel is not served (None while it is); a health problem.
+        self.panel_problem: str | None = None
+        self._panel_retry: asyncio.Task[None] | None = None
+        self.workflow.service_problems = lambda: [self.panel_problem] if self.panel_problem else []
 
     # -- life cycle --------------------------------------------------------------------------
     async def start(self) -> None:
         self.workflow.open()
         await self.server.start()
         await self.tracker.start()
-        try:
-            await self.panel.start()
-        except OSError as exc:
-            logger.error(
-                "workflow panel NOT served on %s:%d: %s (give --panel HOST:PORT)",
-                self.config.panel.host,
-                self.config.panel.port,
-                exc,
+        if not await self._start_panel():
+            self._panel_retry = asyncio.get_running_loop().create_task(
+                self._retry_panel(), name="panel-retry"
             )
-        else:
-            self.panel_url = self.panel.url
-            logger.info("workflow panel at %s", self.panel_url)
         state = self.workflow.state
         logger.info(
             "session %s %s in %s (step %s); tracker %s:%d",
@@ -185,9 +183,38 @@ class RegistrationService:
             self.config.tracker.port,
         )
 
+    async def _start_panel(self) -> bool:
+        """Serve the workflow panel; if its address cannot be bound the service runs on (OpenIGTLink keeps
+        working) but is unhealthy, saying why, until a retry succeeds."""
+        try:
+            await self.panel.start()
+        except OSError as exc:
+            await self.panel.close()
+            endpoint = f"{self.config.panel.host}:{self.config.panel.port}"
+            problem = f"workflow panel not served on {endpoint}: {exc.strerror or exc}"
+            if problem != self.panel_problem:
+                logger.error(
+                    "%s (retrying every %g s; --panel HOST:PORT picks another)", problem, PANEL_RETRY_S
+                )
+            self.panel_problem = problem
+            return False
+        self.panel_problem = None
+        self.panel_url = self.panel.url
+        logger.info("workflow panel at %s", self.panel_url)
+        return True
+
+    async def _retry_panel(self) -> None:
+        while True:
+            await asyncio.sleep(PANEL_RETRY_S)
+            if await self._start_panel():
+                return
+
     async def stop(self) -> None:
         if self._publish_handle is not None:
             self._publish_handle.cancel()
+        if self._panel_retry is not None:
+            self._panel_retry.cancel()
+            await asyncio.gather(self._panel_retry, return_exceptions=True)
         await self.panel.close()
         await self.tracker.close()
         await self.server.close()
@@ -195,13 +222,27 @@ class RegistrationService:
 
     # -- client side -------------------------------------------------------------------------
     def _admit(self, client: ClientConnection, header: Header) -> str | None:
-        """POINT and POLYDATA inputs only from clients that may change state (before the body is read)."""
-        if header.type in INPUT_TYPES:
+        """POINT and POLYDATA inputs only from clients that may change state, refused before the body is read.
+
+        Access follows message order: while a command of this client waits to be handled (it may present
+        the secret), an input behind it is read and judged when its turn comes (:meth:`_refuse_input`).
+        """
+        if header.type in INPUT_TYPES and not client.commands_pending:
             reason = screen_input(self.access, client, f"{header.type} {header.device_name!r}")
             if reason is not None:
                 logger.warning("%s from %s refused: %s", header.type, client.peer, reason)
             return reason
         return None
+
+    def _refuse_input(self, client: ClientConnection, msg: Message) -> bool:
+        """True (and the refusal answered) when ``client`` may not send the input ``msg``."""
+        reason = screen_input(self.access, client, f"{msg.type} {msg.device_name!r}")
+        if reason is None:
+            return False
+        logger.warning("%s from %s refused: %s", msg.type, client.peer, reason)
+        code, error_name = REFUSAL_KINDS["refused"]
+        client.send(status_message(code, msg.device_name, error_name=error_name, text=reason[:1000]))
+        return True
 
     async def _on_command(self, request: CommandRequest, client: ClientConnection) -> CommandResult:
         changes = request.name in COMMANDS and request.name not in READ_ONLY
@@ -220,6 +261,8 @@ class RegistrationService:
         return CommandResult(False, reply.message, reply.message, reply.metadata)
 
     async def _on_client_message(self, client: ClientConnection, msg: Message) -> None:
+        if msg.type in INPUT_TYPES and self._refuse_input(client, msg):
+            return
         if msg.type == "POINT" and msg.device_name == PLANNED_DEVICE and isinstance(msg.body, PointBody):
             labels = [p.name for p in msg.body.points]
             positions = np.array([p.position for p in msg.body.points], dtype=float).reshape(-1, 3)
@@ -254,8 +297,13 @@ class RegistrationService:
         async with self.workflow.lock:
             try:
                 outcome = await apply()
-            except CommandFailed as exc:
-                text = f"{msg.type} {msg.device_name!r} refused, nothing changed: {exc}"
+            except Exception as exc:
+                if isinstance(exc, CommandFailed):
+                    reason = str(exc)
+                else:  # a defect: still answered, as a command's is ("internal error")
+                    logger.exception("%s %r from %s failed", msg.type, msg.device_name, client.peer)
+                    reason = f"internal error: {type(exc).__name__}: {exc}"
+                text = f"{msg.type} {msg.device_name!r} refused, nothing changed: {reason}"
                 logger.error("%s", text)
                 with contextlib.suppress(CommandFailed):
                     self.workflow.record_input_warning(text)

@@ -161,12 +161,17 @@ services:
       - 0.0.0.0:18946
       - --session-dir
       - /var/lib/navreg/sessions
+      - --file-dir
+      - /var/lib/navreg/inputs
     ports:
       - "${NAVREG_BIND_ADDRESS:-127.0.0.1}:${NAVREG_REGISTRATION_PORT:-18945}:18945"
       # the workflow panel (http://127.0.0.1:18946/ on the cart)
       - "${NAVREG_BIND_ADDRESS:-127.0.0.1}:${NAVREG_PANEL_PORT:-18946}:18946"
     volumes:
       - sessions:/var/lib/navreg/sessions
+      # the patients' bone models and plans (SetModel/SetPlannedLandmarks File=/var/lib/navreg/inputs/...,
+      # and the panel's lists), read-only: a folder on the cart, ./inputs beside this file by default
+      - ${NAVREG_INPUTS_DIR:-./inputs}:/var/lib/navreg/inputs:ro
     healthcheck:
       <<: *health
       # healthy while subscribed to tracker-server and the configured model and plan are loaded
@@ -194,6 +199,8 @@ services:
       - 0.0.0.0:18946
       - --session-dir
       - /var/lib/navreg/sessions
+      - --file-dir
+      - /var/lib/navreg/inputs
 
 # A fixed subnet, so that the services can allow exactly its gateway: host clients on the published ports
 # (3D Slicer on the cart, regctl) arrive in the containers from the gateway through docker-proxy. Other

@@ -11,7 +11,8 @@ from the container network to one host is:
 3. the value after ``--host`` that is a wildcard/loopback address becomes ``127.0.0.1``; the value after
    ``--port`` becomes the service's own local port;
 4. a path inside a named volume's mount point (``/var/lib/navreg/sessions/...``) moves to a local folder
-   chosen for that volume;
+   chosen for that volume; a path inside a bind mount's target (``/var/lib/navreg/inputs``) becomes the
+   bind's host folder (``./inputs``: ``<project root>/inputs``);
 5. relative paths (``configs/sim.yaml``) are left alone: the processes run in the project root (the
    folder with docker-compose.yml and configs/, as the image's WORKDIR /app is);
 6. ``environment`` is added to the current environment;
@@ -67,6 +68,7 @@ class Service:
     profiles: tuple[str, ...]
     healthcheck: tuple[str, ...]
     volumes: Mapping[str, str]  # mount point in the container -> named volume
+    binds: Mapping[str, str]  # mount point in the container -> host folder (interpolated)
     aliases: tuple[str, ...]
     raw: Mapping[str, Any] = field(repr=False)
 
@@ -130,6 +132,11 @@ def _as_environment(value: Any, where: str) -> dict[str, str]:
     raise ComposeError(f"{where} must be a mapping or a list of KEY=VALUE")
 
 
+def _host_folder(source: str, compose_file: Path) -> str:
+    """A bind mount's source as compose reads it: relative to the compose file's folder, ``~`` expanded."""
+    return os.path.normpath(compose_file.resolve().parent / os.path.expanduser(source))
+
+
 def _parse_service(name: str, raw: Any, path: Path) -> Service:
     if not isinstance(raw, dict):
         raise ComposeError(f"{path}: services.{name} must be a mapping")
@@ -146,13 +153,22 @@ def _parse_service(name: str, raw: Any, path: Path) -> Service:
         else:
             health = test
     volumes: dict[str, str] = {}
+    binds: dict[str, str] = {}
     for entry in raw.get("volumes") or []:
         if isinstance(entry, str):
-            parts = entry.split(":")
-            if len(parts) >= 2 and not parts[0].startswith((".", "/", "~")):
+            parts = interpolate(entry).split(":")
+            if len(parts) < 2:
+                continue
+            if parts[0].startswith((".", "/", "~")):
+                binds[parts[1]] = _host_folder(parts[0], path)
+            else:
                 volumes[parts[1]] = parts[0]
-        elif isinstance(entry, dict) and entry.get("type", "volume") == "volume" and entry.get("source"):
-            volumes[str(entry["target"])] = str(entry["source"])
+        elif isinstance(entry, dict) and entry.get("source"):
+            kind = entry.get("type", "volume")
+            if kind == "volume":
+                volumes[str(entry["target"])] = str(entry["source"])
+            elif kind == "bind":
+                binds[str(entry["target"])] = _host_folder(interpolate(str(entry["source"])), path)
     aliases: list[str] = []
     networks = raw.get("networks")
     if isinstance(networks, dict):
@@ -161,7 +177,7 @@ def _parse_service(name: str, raw: Any, path: Path) -> Service:
                 aliases.extend(str(a) for a in net.get("aliases") or [])
     profiles = tuple(str(p) for p in raw.get("profiles") or [])
     env = _as_environment(raw.get("environment"), f"{path}: services.{name}.environment")
-    return Service(name, command, env, profiles, health, volumes, tuple(aliases), raw)
+    return Service(name, command, env, profiles, health, volumes, binds, tuple(aliases), raw)
 
 
 def load_compose(path: Path | str = COMPOSE_FILE) -> ComposeProject:
@@ -239,8 +255,11 @@ class LocalNetwork:
 
     def _rewrite_volume_path(self, service: Service, arg: str) -> str | None:
         for mount, volume in service.volumes.items():
-            if volume in self.volume_dirs and (arg == mount or arg.startswith(mount.rstrip("/") + "/")):
+            if volume in self.volume_dirs and _inside(arg, mount):
                 return str(self.volume_dirs[volume]) + arg[len(mount.rstrip("/")) :]
+        for mount, source in service.binds.items():
+            if _inside(arg, mount):
+                return source.rstrip("/") + arg[len(mount.rstrip("/")) :]
         return None
 
     def _executable(self, word: str) -> str:
@@ -279,6 +298,10 @@ class LocalNetwork:
         env = dict(base)
         env.update(self.project.service(service_name).environment)
         return env
+
+
+def _inside(path: str, mount: str) -> bool:
+    return path == mount or path.startswith(mount.rstrip("/") + "/")
 
 
 def with_option(argv: Sequence[str], option: str, value: str) -> list[str]:

@@ -14,6 +14,7 @@ import os
 import shutil
 import signal
 import subprocess
+import tempfile
 import threading
 import time
 import urllib.request
@@ -76,7 +77,27 @@ def status(regctl: Regctl) -> dict[str, str]:
 def test_sim_stack_healthy_and_the_whole_workflow_from_the_host(
     make_stack: StackFactory, venv_bin: Path, generation: str
 ) -> None:
-    stack = make_stack(generation)
+    # the cart's inputs folder (NAVREG_INPUTS_DIR, read-only in the container, which runs as another user)
+    inputs = Path(tempfile.mkdtemp(prefix="navreg-inputs-"))
+    inputs.chmod(0o755)
+    shutil.copy(bundled_femur(), inputs / "patient-femur.ply")
+    (inputs / "patient-femur.ply").chmod(0o644)
+    try:
+        stack = make_stack(generation, NAVREG_INPUTS_DIR=str(inputs))
+        _workflow_from_the_host(stack, venv_bin)
+        # a model from the inputs folder: offered by the panel and loaded by SetModel File=
+        in_container = "/var/lib/navreg/inputs/patient-femur.ply"
+        with urllib.request.urlopen(f"http://127.0.0.1:{stack.panel_port}/api/inputs", timeout=10) as answer:
+            offered = json.loads(answer.read())["models"]
+        assert in_container in offered, offered
+        regctl = Regctl(venv_bin / "regctl", "127.0.0.1", stack.registration_port)
+        loaded = regctl.check("SetModel", File=in_container)
+        say(f"  SetModel from the inputs folder: {loaded.message}")
+    finally:
+        shutil.rmtree(inputs, ignore_errors=True)
+
+
+def _workflow_from_the_host(stack: ComposeStack, venv_bin: Path) -> None:
     start_sim_stack(stack)
     result = run_workflow(venv_bin / "regctl", stack.registration_port, stack.sim_control_port, seed=5)
     say(

@@ -99,10 +99,14 @@ class LocalCompose:
 
     def rewrite(self, service: str, words: list[str]) -> list[str]:
         svc = self.compose["services"][service]
-        mounts = {}
+        mounts: dict[str, Path] = {}
         for vol in svc.get("volumes") or []:
-            source, target = str(vol).split(":")[:2]
-            mounts[target] = self.volume_root / source
+            source, target = as_list([vol])[0].split(":")[:2]
+            # a named volume gets a folder of its own; a bind mount is its host folder (from the project root)
+            bind = source.startswith((".", "/"))
+            mounts[target] = (
+                Path(os.path.normpath(COMPOSE.parent / source)) if bind else self.volume_root / source
+            )
         exe = sys.executable if words[0] == "python" else str(self.bin_dir / words[0])
         out = [exe]
         for prev, word in zip(words, words[1:], strict=False):

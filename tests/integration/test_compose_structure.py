@@ -210,6 +210,10 @@ def test_health_checks_ask_the_programs_restart_and_sessions_volume(compose: dic
         reg = compose["services"][name]
         assert f"sessions:{SESSIONS_MOUNT}" in reg["volumes"], name
         assert _value(as_list(reg["command"]), "--session-dir") == SESSIONS_MOUNT, name
+        # the cart's inputs folder: read-only, and the one folder of files SetModel may read besides the defaults
+        assert "${NAVREG_INPUTS_DIR:-./inputs}:/var/lib/navreg/inputs:ro" in reg["volumes"], name
+        assert _value(as_list(reg["command"]), "--file-dir") == "/var/lib/navreg/inputs", name
+    assert (ROOT / "inputs" / "README.md").is_file()  # the default bind source exists in a checkout
     assert _value(as_list(compose["services"]["vicra-sim"]["command"]), "--control") == "0.0.0.0:8766"
 
 

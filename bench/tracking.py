@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from navdemo.compose import free_local_port
+from navdemo.compose import free_local_port, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
 PEERS = Path(os.environ.get("IGTL_PEERS", ROOT / ".peers"))
@@ -72,19 +72,6 @@ def _start_simulator() -> tuple[subprocess.Popen[str], str]:
     )
     assert sim.stdout is not None
     return sim, sim.stdout.readline().strip()
-
-
-def _wait_port(port: int, proc: subprocess.Popen | None = None, timeout_s: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"process exited ({proc.returncode}) before listening on {port}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise TimeoutError(f"nothing on port {port}")
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -191,7 +178,7 @@ def measure_latency(work: Path) -> dict[str, object]:
         env=_env(),
     )
     try:
-        _wait_port(port, server)
+        wait_for_port(port, server)
         # Wait until the tracker streams (set-up takes about a second).
         deadline = time.monotonic() + 15
         while time.monotonic() < deadline:
@@ -224,7 +211,7 @@ def measure_latency(work: Path) -> dict[str, object]:
         env=_env(),
     )
     try:
-        _wait_port(base_port, sender)
+        wait_for_port(base_port, sender)
         baseline, base_summaries = _latency_run(base_port, work, "base")
     finally:
         _stop(sender)
@@ -240,7 +227,7 @@ def baseline_sender(port: int, rate_hz: float, clients: int, duration_s: float) 
     listener.bind(("127.0.0.1", port))
     listener.listen(16)
     conns = []
-    for _ in range(clients + 1):  # the readiness probe of _wait_port connects once first
+    for _ in range(clients + 1):  # the readiness probe of wait_for_port connects once first
         conn, _ = listener.accept()
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conns.append(conn)
@@ -389,7 +376,7 @@ def measure_idle_cpu(work: Path, seconds: float = 5.0) -> float:
         env=_env(),
     )
     try:
-        _wait_port(port, server)
+        wait_for_port(port, server)
         time.sleep(2.0)
         before = _cpu_seconds(server.pid)
         time.sleep(seconds)

@@ -29,7 +29,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from navdemo.compose import free_local_port
+from navdemo.compose import free_local_port, wait_for_port
 from protocols.igtl.codec import Message, MessageDecoder, encode_message
 from protocols.igtl.commands import build_command_message, parse_command_reply, reply_key
 from protocols.igtl.crc64 import crc64
@@ -88,19 +88,6 @@ def rss_kb(pid: int) -> int:
         return 0
     match = re.search(r"^VmRSS:\s+(\d+) kB", text, re.M)
     return int(match.group(1)) if match else 0
-
-
-def wait_port(port: int, proc: subprocess.Popen[Any] | None = None, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"process exited ({proc.returncode}) before listening on {port}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout_s} s")
 
 
 class Proc:
@@ -243,7 +230,7 @@ class Stack:
         ]  # fmt: skip
         self._restarts += 1
         self.sim = Proc("vicra-sim", argv, self.work / f"vicra-sim-{self._restarts}.log", first_lines=2)
-        wait_port(self.control_port, self.sim.proc)
+        wait_for_port(self.control_port, self.sim.proc)
         self._control = None
 
     def start_tracker(self) -> None:
@@ -252,7 +239,7 @@ class Stack:
             "--device", self.device_url, "--port", str(self.tracker_port), *self._tracker_args,
         ]  # fmt: skip
         self.tracker = Proc("tracker-server", argv, self.work / "tracker-server.log")
-        wait_port(self.tracker_port, self.tracker.proc)
+        wait_for_port(self.tracker_port, self.tracker.proc)
 
     def start_registration(self, extra: Sequence[str] = ()) -> None:
         self.registration_port = free_local_port()
@@ -265,7 +252,7 @@ class Stack:
         self.registration = Proc(
             "registration-service", argv, self.work / "registration-service.log", first_lines=1
         )
-        wait_port(self.registration_port, self.registration.proc)
+        wait_for_port(self.registration_port, self.registration.proc)
 
     def kill_sim(self) -> None:
         assert self.sim is not None
@@ -542,5 +529,4 @@ __all__ = [
     "measure_rate",
     "p99",
     "rss_kb",
-    "wait_port",
 ]

@@ -9,11 +9,10 @@ import socket
 import struct
 import subprocess
 import threading
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from navdemo.compose import free_local_port
+from navdemo.compose import free_local_port, wait_for_port
 from protocols.ndi.commands import parse_command
 from protocols.ndi.replies import frame_reply
 from protocols.ndi.tracking import HandleStatus, ToolTransform, TrackingReply, encode_bx, encode_tx
@@ -164,19 +163,6 @@ class ScriptedNdiPeer:
 
 VENV_BIN = ROOT / ".venv" / "bin"
 SIM_CONFIG = ROOT / "configs" / "sim.yaml"
-
-
-def wait_for_port(port: int, timeout_s: float = 10.0, proc: subprocess.Popen | None = None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"process exited with {proc.returncode} before listening on {port}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout_s} s")
 
 
 def stop_process(proc: subprocess.Popen) -> None:

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from navdemo.compose import free_local_port
+from navdemo.compose import free_local_port, wait_for_port
 
-from .helpers import SIM_CONFIG, VENV_BIN, stop_process, wait_for_port
+from .helpers import SIM_CONFIG, VENV_BIN, stop_process
 
 pytestmark = pytest.mark.timeout(60)
 EXE = str(VENV_BIN / "tracker-server")

@@ -20,7 +20,7 @@ import shutil
 import socket
 import subprocess
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -277,20 +277,30 @@ class WorkflowResult:
     steps: list[str]
 
 
+def _messages_after(host: str, port: int, first: bytes, timeout_s: float) -> Iterator[Any]:
+    """The messages a service sends on a new v2 connection (after the hello and ``first``), until the deadline
+    or until it closes the connection."""
+    from protocols.igtl.client import v2_hello_message
+    from protocols.igtl.codec import MessageDecoder, encode_message
+
+    deadline = time.monotonic() + timeout_s
+    with socket.create_connection((host, port), timeout=timeout_s) as sock:
+        sock.sendall(encode_message(v2_hello_message()) + first)
+        decoder = MessageDecoder()
+        while time.monotonic() < deadline:
+            sock.settimeout(max(0.1, deadline - time.monotonic()))
+            data = sock.recv(1 << 16)
+            if not data:
+                return
+            yield from decoder.feed(data)
+
+
 def send_planned_landmarks(
     host: str, port: int, labels: Sequence[str], points: np.ndarray, timeout_s: float = 10.0
 ) -> str:
     """POINT ``PlannedLandmarks`` (RAS), as Slicer sends a markups node; returns the service's STATUS text.
     Raises CartError when the service refuses it."""
-    from protocols.igtl.client import v2_hello_message
-    from protocols.igtl.codec import (
-        Message,
-        MessageDecoder,
-        PointBody,
-        PointElement,
-        StatusBody,
-        encode_message,
-    )
+    from protocols.igtl.codec import Message, PointBody, PointElement, StatusBody, encode_message
 
     body = PointBody(
         tuple(
@@ -299,21 +309,12 @@ def send_planned_landmarks(
         )
     )
     message = Message("POINT", "PlannedLandmarks", body, header_version=2)
-    deadline = time.monotonic() + timeout_s
-    with socket.create_connection((host, port), timeout=timeout_s) as sock:
-        sock.sendall(encode_message(v2_hello_message()) + encode_message(message))
-        decoder = MessageDecoder()
-        while time.monotonic() < deadline:
-            sock.settimeout(max(0.1, deadline - time.monotonic()))
-            data = sock.recv(1 << 16)
-            if not data:
-                break
-            for reply in decoder.feed(data):
-                if reply.type == "STATUS" and reply.device_name == "PlannedLandmarks":
-                    assert isinstance(reply.body, StatusBody)
-                    if reply.body.code != 1:
-                        raise CartError(f"PlannedLandmarks refused: {reply.body.text}")
-                    return reply.body.text
+    for reply in _messages_after(host, port, encode_message(message), timeout_s):
+        if reply.type == "STATUS" and reply.device_name == "PlannedLandmarks":
+            assert isinstance(reply.body, StatusBody)
+            if reply.body.code != 1:
+                raise CartError(f"PlannedLandmarks refused: {reply.body.text}")
+            return reply.body.text
     raise CartError("no STATUS reply to POINT PlannedLandmarks")
 
 
@@ -321,22 +322,12 @@ def received_reference_to_ras(
     host: str, port: int, timeout_s: float = 10.0
 ) -> tuple[np.ndarray, dict[str, str]]:
     """The ``ReferenceToRas`` TRANSFORM registration-service publishes (sent to every client on connect)."""
-    from protocols.igtl.client import v2_hello_message
-    from protocols.igtl.codec import MessageDecoder, TransformBody, encode_message
+    from protocols.igtl.codec import TransformBody
 
-    deadline = time.monotonic() + timeout_s
-    with socket.create_connection((host, port), timeout=timeout_s) as sock:
-        sock.sendall(encode_message(v2_hello_message()))
-        decoder = MessageDecoder()
-        while time.monotonic() < deadline:
-            sock.settimeout(max(0.1, deadline - time.monotonic()))
-            data = sock.recv(1 << 16)
-            if not data:
-                break
-            for message in decoder.feed(data):
-                if message.type == "TRANSFORM" and message.device_name == "ReferenceToRas":
-                    assert isinstance(message.body, TransformBody)
-                    return np.asarray(message.body.matrix, dtype=np.float64), dict(message.metadata)
+    for message in _messages_after(host, port, b"", timeout_s):
+        if message.type == "TRANSFORM" and message.device_name == "ReferenceToRas":
+            assert isinstance(message.body, TransformBody)
+            return np.asarray(message.body.matrix, dtype=np.float64), dict(message.metadata)
     raise CartError(f"no ReferenceToRas from {host}:{port} within {timeout_s:g} s")
 
 

@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from navdemo.compose import free_local_port
+from bench.registration_sim import farthest_points
+from navdemo.compose import free_local_port, stop_process
 from navdemo.simcontrol import SimControl
 from protocols.igtl.client import IgtlClient
 from protocols.igtl.codec import Message, TransformBody
@@ -55,15 +56,6 @@ def _env() -> dict[str, str]:
 def _cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _spread(points: np.ndarray, count: int, first: int = 0) -> np.ndarray:
-    chosen = [first]
-    gap = np.linalg.norm(points - points[first], axis=1)
-    for _ in range(count - 1):
-        chosen.append(int(np.argmax(gap)))
-        gap = np.minimum(gap, np.linalg.norm(points - points[chosen[-1]], axis=1))
-    return points[chosen]
 
 
 class Clients:
@@ -178,13 +170,7 @@ def _start(work: Path, rate_hz: int) -> tuple[list[subprocess.Popen[Any]], SimCo
 
 def _stop(procs: list[subprocess.Popen[Any]]) -> None:
     for proc in reversed(procs):
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        stop_process(proc, timeout_s=10)
 
 
 def _wait(predicate: Any, timeout: float) -> bool:
@@ -273,7 +259,7 @@ def measure_rate(rate_hz: int) -> dict[str, Any]:
             _wait(
                 lambda: clients is not None and clients.command("GetStatus")[2].get("PointerValid") == "1", 30
             )
-            planned = _spread(bone, 4)
+            planned = bone[farthest_points(bone, 4, 0)]
             plan = work / "plan.mrk.json"
             write_markups_json(plan, [f"L-{i + 1}" for i in range(4)], planned, name="PlannedLandmarks")
             clients.check("SetPlannedLandmarks", File=plan)
@@ -287,7 +273,7 @@ def measure_rate(rate_hz: int) -> dict[str, Any]:
                     clients.check("CollectLandmark", Index=i)
             clients.check("RegisterLandmarks")
             patch = bone[np.linalg.norm(bone - bone[700], axis=1) < 45.0]
-            path = _spread(patch, POINTS + FAST_POINTS, first=0)
+            path = patch[farthest_points(patch, POINTS + FAST_POINTS, 0)]
             sim.place_tip(path[0])
             time.sleep(0.5)
             with clients.lock:

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from navdemo.compose import free_local_port, wait_for_port
+from navdemo.compose import free_local_port, stop_process, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
 PEERS = Path(os.environ.get("IGTL_PEERS", ROOT / ".peers"))
@@ -72,16 +72,6 @@ def _start_simulator() -> tuple[subprocess.Popen[str], str]:
     )
     assert sim.stdout is not None
     return sim, sim.stdout.readline().strip()
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 def _summary(text: str) -> dict[str, float]:
@@ -192,8 +182,8 @@ def measure_latency(work: Path) -> dict[str, object]:
                 break
         ours, our_summaries = _latency_run(port, work, "ours")
     finally:
-        _stop(server)
-        _stop(sim)
+        stop_process(server)
+        stop_process(sim)
 
     base_port = free_local_port()
     sender = subprocess.Popen(
@@ -214,7 +204,7 @@ def measure_latency(work: Path) -> dict[str, object]:
         wait_for_port(base_port, sender)
         baseline, base_summaries = _latency_run(base_port, work, "base")
     finally:
-        _stop(sender)
+        stop_process(sender)
     return {"ours": ours, "baseline": baseline, "ours_summary": our_summaries, "base_summary": base_summaries}
 
 
@@ -278,7 +268,7 @@ def measure_polling(work: Path, seconds: float = 4.0) -> dict[str, float]:
         time.sleep(seconds)
         session.stop()
     finally:
-        _stop(sim)
+        stop_process(sim)
     span = frames[-1] - frames[0] + 1 if frames else 0
     return {
         "rt_median_ms": 1000 * float(np.median(round_trips)),
@@ -382,7 +372,7 @@ def measure_idle_cpu(work: Path, seconds: float = 5.0) -> float:
         time.sleep(seconds)
         return 100.0 * (_cpu_seconds(server.pid) - before) / seconds
     finally:
-        _stop(server)
+        stop_process(server)
 
 
 # ----------------------------------------------------------------------------- report

@@ -218,6 +218,17 @@ def wait_for_port(port: int, proc: subprocess.Popen[Any] | None = None, timeout_
     raise TimeoutError(f"nothing listening on {LOOPBACK}:{port} after {timeout_s} s")
 
 
+def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 5.0) -> None:
+    """SIGTERM, and SIGKILL if it has not ended within ``timeout_s``."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
 class LocalNetwork:
     """Maps the compose network onto this host and rewrites service commands (rules in the module doc)."""
 

@@ -12,7 +12,7 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from navdemo.compose import free_local_port, wait_for_port
+from navdemo.compose import free_local_port, stop_process, wait_for_port
 from protocols.ndi.commands import parse_command
 from protocols.ndi.replies import frame_reply
 from protocols.ndi.tracking import HandleStatus, ToolTransform, TrackingReply, encode_bx, encode_tx
@@ -163,16 +163,6 @@ class ScriptedNdiPeer:
 
 VENV_BIN = ROOT / ".venv" / "bin"
 SIM_CONFIG = ROOT / "configs" / "sim.yaml"
-
-
-def stop_process(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 class SimProcess:

@@ -7,9 +7,7 @@ clients are raw sockets. Rates are compared with the same receiver's rate just b
 
 from __future__ import annotations
 
-import re
 import socket
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -17,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from bench.faults.harness import RateMeter, measure_rate
 from navdemo.compose import free_local_port
 from protocols.igtl.codec import encode_message
 from protocols.igtl.commands import build_command_message
@@ -40,24 +39,6 @@ def stack(request: pytest.FixtureRequest) -> Iterator[tuple[SimProcess, TrackerS
     assert "no reply within" not in log, "the device poll timed out"
 
 
-def _rate(peers: Path, port: int, seconds: float) -> float:
-    out = subprocess.run(
-        [
-            str(peers / "igtl_recv_count"),
-            "127.0.0.1",
-            str(port),
-            "0",
-            "--duration-s",
-            str(seconds),
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=seconds + 15,
-    ).stdout
-    return int(re.search(r"received=(\d+)", out).group(1)) / seconds  # type: ignore[union-attr]
-
-
 def _flood(port: int, payload: bytes, read: bool, stop: threading.Event) -> None:
     """Write ``payload`` in one go, then (if ``read``) keep reading replies until ``stop``."""
     with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
@@ -72,7 +53,7 @@ def _flood(port: int, payload: bytes, read: bool, stop: threading.Event) -> None
 
 
 def _flood_window(
-    peers: Path, port: int, watcher: StreamWatcher, payload: bytes, reads_replies: bool
+    port: int, watcher: StreamWatcher, payload: bytes, reads_replies: bool
 ) -> tuple[float, list[float]]:
     """The receiver's rate while two clients flood, and the GetStatus round trips meanwhile."""
     stop = threading.Event()
@@ -80,19 +61,7 @@ def _flood_window(
         threading.Thread(target=_flood, args=(port, payload, reads_replies, stop), daemon=True)
         for _ in range(2)
     ]
-    receiver = subprocess.Popen(
-        [
-            str(peers / "igtl_recv_count"),
-            "127.0.0.1",
-            str(port),
-            "0",
-            "--duration-s",
-            str(WINDOW_S),
-            "--quiet",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+    receiver = RateMeter(port, WINDOW_S)
     answered = []
     try:
         time.sleep(0.2)
@@ -104,11 +73,11 @@ def _flood_window(
             answered.append(time.monotonic() - started)
             assert status["ok"] == "True" and status["state"] == "tracking"
             time.sleep(0.1)
-        out, _ = receiver.communicate(timeout=WINDOW_S + 15)
+        rate, _ = receiver.result()
     finally:
         stop.set()
-        stop_process(receiver)
-    return int(re.search(r"received=(\d+)", out).group(1)) / WINDOW_S, answered  # type: ignore[union-attr]
+        stop_process(receiver.proc)
+    return rate, answered
 
 
 @pytest.mark.parametrize("reads_replies", [False, True], ids=["never-reads", "reads"])
@@ -126,8 +95,8 @@ def test_command_flood_in_one_write_leaves_the_stream_and_getstatus(
         # three (baseline, flood) pairs; a server that the flood really slows fails all three.
         tries = []
         for _ in range(3):
-            baseline = _rate(igtl_peers, server.port, WINDOW_S)
-            during, answered = _flood_window(igtl_peers, server.port, watcher, payload, reads_replies)
+            baseline = measure_rate(server.port, WINDOW_S)
+            during, answered = _flood_window(server.port, watcher, payload, reads_replies)
             tries.append((during, baseline, max(answered)))
             if during >= 0.95 * baseline:
                 break

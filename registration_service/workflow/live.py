@@ -29,7 +29,6 @@ from typing import Any
 
 import numpy as np
 
-from registration_service.poses import Pose
 from registration_service.workflow.collecting import CollectionSteps
 from registration_service.workflow.common import CommandFailed, Outcome, fmt
 from registration_service.workflow.guidance import GuidanceSteps
@@ -60,13 +59,11 @@ class LiveFit:
     fit_ms: float
     points_key: tuple[Any, ...]
     basis: dict[str, Any]  # what the guidance needs of it (workflow.guidance._design_basis)
-    latency_ms: float | None  # from the newest point's tracker frame arriving to the fit being ready
 
 
 @dataclass
 class LiveStats:
     fits: int = 0
-    published: int = 0
     withheld: int = 0
     withheld_reason: str = ""
     stopped_at_target: bool = False
@@ -106,7 +103,6 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
         self._refresh_timer: asyncio.TimerHandle | None = None
         self._last_live_start = -1e9
         self._last_guidance = -1e9
-        self._sample_arrivals: dict[int, float] = {}
         self._record_key: tuple[Any, ...] = ()
         self.add_outputs_listener(self._state_changed)
 
@@ -190,12 +186,6 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
                 "registration of record"
             )
         return Outcome(text, metadata)
-
-    def _sample_surface(self, pose: Pose) -> None:
-        before = len(self.state.surface)
-        super()._sample_surface(pose)
-        if len(self.state.surface) > before:
-            self._sample_arrivals[len(self.state.surface)] = pose.arrival
 
     # -- after every change ------------------------------------------------------------------------------
     def _points_key(self) -> tuple[Any, ...]:
@@ -320,8 +310,6 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
         if result.status != "ok":
             self._withhold("; ".join(result.warnings) or "failed the quality gates")
             return
-        arrival = self._sample_arrivals.get(count)
-        latency = None if arrival is None else (self.clock() - arrival) * 1e3
         basis = {
             "pose": np.asarray(result.matrix, dtype=float),
             "noise": effective_noise(result.noise, inputs.noise),
@@ -342,9 +330,7 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
             fit_ms=fit_ms,
             points_key=key,
             basis=basis,
-            latency_ms=latency,
         )
-        self._live_stats.published += 1
         for listener in list(self._live_listeners):
             try:
                 listener()

@@ -116,15 +116,19 @@ def run_guidance_job(job: GuidanceJob, regions: dict[str, Any]) -> GuidanceView:
 
 
 def region_for(model: Any, spec: dict[str, Any], miss_mm: float, cache: dict[str, Any]) -> Any:
-    """The Region of a spec (kind ball: center_ras + radius_mm; points / grown: points + radius_mm), cached."""
+    """The Region of a spec (kind ball: center_ras + radius_mm; points / grown: points + radius_mm). A set region
+    is cached for its model (kept with it: an id alone may come back for another model); the grown one changes
+    with every point, so it is not."""
     from registration_service.algorithms import guidance as algorithm
 
-    key = f"{id(model)}:{miss_mm}:{spec.get('kind')}:{spec.get('radius_mm')}:" + ",".join(
-        f"{v:.2f}" for v in np.asarray(spec.get("center_ras", spec.get("points", [])), dtype=float).ravel()
-    )
+    if spec["kind"] == "ball":
+        key = f"{miss_mm}:ball:{spec['radius_mm']}:" + ",".join(f"{v:.2f}" for v in spec["center_ras"])
+    else:
+        points = np.asarray(spec["points"], dtype=float).ravel()
+        key = f"{miss_mm}:{spec['kind']}:{spec['radius_mm']}:" + ",".join(f"{v:.2f}" for v in points)
     cached = cache.get(key)
-    if cached is not None:
-        return cached
+    if cached is not None and cached[0] is model:
+        return cached[1]
     if spec["kind"] == "ball":
         region = algorithm.region_in_ball(model, spec["center_ras"], spec["radius_mm"], miss_mm=miss_mm)
     else:
@@ -132,9 +136,10 @@ def region_for(model: Any, spec: dict[str, Any], miss_mm: float, cache: dict[str
         region = algorithm.region_near_points(
             model, spec["points"], spec["radius_mm"], miss_mm=miss_mm, what=what
         )
-    if len(cache) >= 8:
-        cache.clear()
-    cache[key] = region
+    if spec["kind"] != "grown":
+        if len(cache) >= 8:
+            cache.clear()
+        cache[key] = (model, region)
     return region
 
 

@@ -28,9 +28,10 @@ from typing import Any
 import numpy as np
 
 from navdemo import planning
-from navdemo.compose import PROJECT_ROOT
-from navdemo.regctl import Regctl
+from navdemo.compose import PROJECT_ROOT, free_local_port
+from navdemo.regctl import Regctl, outcome_text
 from navdemo.simcontrol import SimControl
+from registration_service.config import BUNDLED_FEMUR
 
 COMPOSE_FILE = PROJECT_ROOT / "docker-compose.yml"
 IMAGE = "navreg:latest"
@@ -113,12 +114,6 @@ def free_subnet() -> tuple[str, str]:
     raise CartError("no free /24 in 172.31.0.0/16 for a test network")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @dataclass
 class ComposeStack:
     """One compose project of docker-compose.yml on this host."""
@@ -135,7 +130,7 @@ class ComposeStack:
     ) -> ComposeStack:
         """A project whose published ports are free ephemeral ports (never the cart's standard ones), on a
         network subnet no other Docker network uses (the services allow its gateway)."""
-        ports = {name: free_port() for name in PORT_VARIABLES}
+        ports = {name: free_local_port() for name in PORT_VARIABLES}
         subnet, gateway = free_subnet()
         merged = {name: str(port) for name, port in ports.items()}
         merged.update({"NAVREG_SUBNET": subnet, "NAVREG_GATEWAY": gateway})
@@ -333,18 +328,10 @@ def received_reference_to_ras(
 
 def collect(regctl: Regctl, command: str, attempts: int = 5, **attributes: object) -> str:
     """A Collect* command, retried while the service says the stylus is not yet still or seen."""
-    last = ""
-    for _ in range(attempts):
-        outcome = regctl.run(command, **attributes)
-        if outcome.ok:
-            return outcome.message
-        last = outcome.message or outcome.stderr.strip()
-        time.sleep(0.3)
-    raise CartError(f"{command} {attributes or ''} kept failing: {last}")
-
-
-def bundled_femur() -> Path:
-    return PROJECT_ROOT / "registration_service" / "data" / "ProximalFemur.ply"
+    outcome = regctl.retry(command, attempts, attributes)
+    if not outcome.ok:
+        raise CartError(f"{command} {attributes or ''} kept failing: {outcome_text(outcome)}")
+    return outcome.message
 
 
 def plan_landmarks(surface: planning.Surface, count: int, seed: int) -> tuple[list[str], np.ndarray]:
@@ -375,7 +362,7 @@ def run_workflow(
     same bone the service and the simulator use)."""
     start = time.monotonic()
     rng = np.random.default_rng(seed + 1)
-    surface = load_surface(model or bundled_femur())
+    surface = load_surface(model or BUNDLED_FEMUR)
     labels, planned = plan_landmarks(surface, landmarks, seed)
     regctl = Regctl(regctl_executable, host, registration_port)
     steps = [f"PlannedLandmarks: {send_planned_landmarks(host, registration_port, labels, planned)}"]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import logging
 import subprocess
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -92,3 +94,32 @@ class Regctl:
         if not outcome.ok:
             raise RegctlError(outcome)
         return outcome
+
+    def retry(
+        self,
+        command: str,
+        attempts: int,
+        attributes: Mapping[str, object],
+        before: Callable[[], None] | None = None,
+    ) -> CommandOutcome:
+        """``command`` up to ``attempts`` times, 0.3 s apart, until it succeeds (a Collect* waits for a still,
+        seen stylus); the last outcome either way. ``before`` runs before each attempt."""
+        outcome = None
+        for attempt in range(attempts):
+            if attempt:
+                logger.info("%s refused (%s); retrying", command, outcome_text(outcome))
+                time.sleep(0.3)
+            if before is not None:
+                before()
+            outcome = self.run(command, **attributes)
+            if outcome.ok:
+                break
+        assert outcome is not None
+        return outcome
+
+
+def outcome_text(outcome: CommandOutcome | None) -> str:
+    """What a failed command said (its reply, else regctl's error output)."""
+    if outcome is None:
+        return ""
+    return outcome.message or outcome.stderr.strip()

@@ -17,7 +17,7 @@ import numpy as np
 from navdemo import guided, planning
 from navdemo.compose import PROJECT_ROOT, ComposeProject, LocalNetwork, option_value, with_option
 from navdemo.processes import ManagedProcess
-from navdemo.regctl import CommandOutcome, Regctl, RegctlError
+from navdemo.regctl import CommandOutcome, Regctl, RegctlError, outcome_text
 from navdemo.simcontrol import SimControl
 
 if TYPE_CHECKING:
@@ -238,16 +238,10 @@ class Demo:
     def _collect_reply(
         self, regctl: Regctl, command: str, attempts: int = 4, **attributes: object
     ) -> CommandOutcome:
-        last = ""
-        for _ in range(attempts):
-            self.check_alive()
-            outcome = regctl.run(command, **attributes)
-            if outcome.ok:
-                return outcome
-            last = outcome.message or outcome.stderr.strip()
-            logger.info("%s refused (%s); retrying", command, last)
-            time.sleep(0.3)
-        raise DemoFailure(f"{command} {attributes or ''} kept failing: {last}")
+        outcome = regctl.retry(command, attempts, attributes, before=self.check_alive)
+        if not outcome.ok:
+            raise DemoFailure(f"{command} {attributes or ''} kept failing: {outcome_text(outcome)}")
+        return outcome
 
     def _pivot_calibration(self, regctl: Regctl, sim: SimControl, center: np.ndarray) -> None:
         """The simulated stylus's true tip is not its nominal one (vicra-sim --tip-error-mm): pivot it about a

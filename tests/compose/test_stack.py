@@ -27,16 +27,16 @@ import pytest
 
 from navdemo.cart import (
     ComposeStack,
-    bundled_femur,
     collect,
-    free_port,
     load_surface,
     plan_landmarks,
     run_workflow,
     send_planned_landmarks,
 )
+from navdemo.compose import free_local_port
 from navdemo.regctl import Regctl
 from navdemo.simcontrol import SimControl
+from registration_service.config import BUNDLED_FEMUR
 
 from .conftest import TERMINAL, StackFactory, _unavailable
 
@@ -80,7 +80,7 @@ def test_sim_stack_healthy_and_the_whole_workflow_from_the_host(
     # the cart's inputs folder (NAVREG_INPUTS_DIR, read-only in the container, which runs as another user)
     inputs = Path(tempfile.mkdtemp(prefix="navreg-inputs-"))
     inputs.chmod(0o755)
-    shutil.copy(bundled_femur(), inputs / "patient-femur.ply")
+    shutil.copy(BUNDLED_FEMUR, inputs / "patient-femur.ply")
     (inputs / "patient-femur.ply").chmod(0o644)
     try:
         stack = make_stack(generation, NAVREG_INPUTS_DIR=str(inputs))
@@ -160,7 +160,7 @@ def test_registration_service_crash_and_recreation_resume_the_session(
     stack = make_stack("v1")
     start_sim_stack(stack)
     regctl = Regctl(venv_bin / "regctl", "127.0.0.1", stack.registration_port)
-    surface = load_surface(bundled_femur())
+    surface = load_surface(BUNDLED_FEMUR)
     labels, planned = plan_landmarks(surface, 4, seed=11)
     send_planned_landmarks("127.0.0.1", stack.registration_port, labels, planned)
     acknowledged = set()
@@ -302,7 +302,7 @@ def test_device_loss_and_return_without_restarting_tracker_server(make_stack: St
 def host_simulator(venv_bin: Path) -> Iterator[tuple[str, int, subprocess.Popen[str]]]:
     """vicra-sim on a pty of this host, the pty given the group and mode of a USB serial adapter
     (root:dialout 0660). Yields (pty path, control port, process)."""
-    control = free_port()
+    control = free_local_port()
     proc = subprocess.Popen(
         [str(venv_bin / "vicra-sim"), "--pty", "--control", f"127.0.0.1:{control}", "--seed", "3"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, text=True,
@@ -381,7 +381,7 @@ def test_hardware_profile_on_a_simulated_serial_device(
             tip = np.fromstring(pivot.reply["metadata"]["StylusTipToStylus"], sep=" ").reshape(4, 4)[:3, 3]
             truth = np.asarray(sim.request({"cmd": "ground_truth"})["StylusTipToStylus"])[:3, 3]
             assert np.linalg.norm(tip - truth) < 1.0, (tip, truth)
-            sim.place_tip(load_surface(bundled_femur()).vertices[100])
+            sim.place_tip(load_surface(BUNDLED_FEMUR).vertices[100])
             assert "surface point 1" in collect(regctl, "CollectSurfacePoint")
 
         # the camera's cable is pulled: the simulator goes away

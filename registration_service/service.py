@@ -37,7 +37,7 @@ from protocols.igtl.codec import (
     best_text_encoding,
     status_message,
 )
-from protocols.igtl.commands import REFUSAL_KINDS, CommandRequest, CommandResult
+from protocols.igtl.commands import CommandRequest, CommandResult
 from protocols.igtl.server import ClientConnection, IgtlServer
 from registration_service.commands import COMMANDS, READ_ONLY, execute
 from registration_service.config import ConfigError, ServiceConfig
@@ -222,27 +222,11 @@ class RegistrationService:
 
     # -- client side -------------------------------------------------------------------------
     def _admit(self, client: ClientConnection, header: Header) -> str | None:
-        """POINT and POLYDATA inputs only from clients that may change state, refused before the body is read.
-
-        Access follows message order: while a command of this client waits to be handled (it may present
-        the secret), an input behind it is read and judged when its turn comes (:meth:`_refuse_input`).
-        """
-        if header.type in INPUT_TYPES and not client.commands_pending:
-            reason = screen_input(self.access, client, f"{header.type} {header.device_name!r}")
-            if reason is not None:
-                logger.warning("%s from %s refused: %s", header.type, client.peer, reason)
-            return reason
+        """POINT and POLYDATA inputs only from clients that may change state, refused before the body is read
+        (the server judges again, in message order, an input behind a command that may present the secret)."""
+        if header.type in INPUT_TYPES:
+            return screen_input(self.access, client, f"{header.type} {header.device_name!r}")
         return None
-
-    def _refuse_input(self, client: ClientConnection, msg: Message) -> bool:
-        """True (and the refusal answered) when ``client`` may not send the input ``msg``."""
-        reason = screen_input(self.access, client, f"{msg.type} {msg.device_name!r}")
-        if reason is None:
-            return False
-        logger.warning("%s from %s refused: %s", msg.type, client.peer, reason)
-        code, error_name = REFUSAL_KINDS["refused"]
-        client.send(status_message(code, msg.device_name, error_name=error_name, text=reason[:1000]))
-        return True
 
     async def _on_command(self, request: CommandRequest, client: ClientConnection) -> CommandResult:
         changes = request.name in COMMANDS and request.name not in READ_ONLY
@@ -261,8 +245,6 @@ class RegistrationService:
         return CommandResult(False, reply.message, reply.message, reply.metadata)
 
     async def _on_client_message(self, client: ClientConnection, msg: Message) -> None:
-        if msg.type in INPUT_TYPES and self._refuse_input(client, msg):
-            return
         if msg.type == "POINT" and msg.device_name == PLANNED_DEVICE and isinstance(msg.body, PointBody):
             labels = [p.name for p in msg.body.points]
             positions = np.array([p.position for p in msg.body.points], dtype=float).reshape(-1, 3)

@@ -15,9 +15,9 @@ Input is bounded so that no client can hold the event loop (and the device poll 
 
 * bytes are only framed as they arrive (:class:`~protocols.igtl.framing.MessageFramer`): a message whose
   header declares more than its type's limit, or that ``admission`` refuses (e.g. an input from a client
-  not allowed to change state), is answered and its body dropped unread; ``admission`` sees
-  :attr:`ClientConnection.commands_pending`, so it can leave to the handler a message that a command
-  ahead of it may still decide (messages are handled in the order they were sent);
+  not allowed to change state), is answered and its body dropped unread; while a command of the same
+  client is still waiting ahead of it (it may present the secret), a message ``admission`` refuses is read
+  after all and judged again when its turn comes (messages are handled in the order they were sent);
 * framed messages wait in the client's queue; past ``max_queued_messages`` or ``max_queued_bytes`` the
   server stops reading that socket (TCP then slows the sender) until the queue drains;
 * one worker task per client checks and decodes one message per turn of the event loop, in order; a body
@@ -128,6 +128,8 @@ class ClientConnection(asyncio.Protocol):
         self.authenticated = False
         #: Commands framed from this client and not yet handled (what they do is not known yet).
         self.commands_pending = 0
+        #: Headers refused while a command was pending, in stream order: judged again at their turn.
+        self._judge_again: deque[Header] = deque()
         #: 1 until the client sends any v2 message, then 2 (§1.5).
         self.header_version = server.min_header_version
         self.closed = False
@@ -331,12 +333,32 @@ class ClientConnection(asyncio.Protocol):
     # ---------------------------------------------------------------- incoming messages
 
     def _admit(self, header: Header) -> str | None:
-        """The server's admission of one complete header (in stream order); counts the commands admitted."""
+        """The server's admission of one complete header, in stream order.
+
+        Messages are handled in the order they were sent, so a command still waiting ahead (it may present
+        the secret) can change the answer: a message refused then is read after all and judged again when
+        its turn comes (:meth:`_judged_again`)."""
         admission = self._server.admission
         reason = None if admission is None else admission(self, header)
-        if reason is None and is_command_type(header.type, header.device_name):
+        command = is_command_type(header.type, header.device_name)
+        if reason is not None and self.commands_pending and not command:
+            self._judge_again.append(header)
+            return None
+        if reason is None and command:
             self.commands_pending += 1
         return reason
+
+    def _judged_again(self, item: Framed) -> bool:
+        """True (and the refusal answered) when ``item`` was admitted only for later and is still refused."""
+        if not self._judge_again or self._judge_again[0] is not item.header:
+            return False
+        self._judge_again.popleft()
+        admission = self._server.admission
+        reason = None if admission is None else admission(self, item.header)
+        if reason is None:
+            return False
+        self._reject(item.header, item.body, reason, "refused")
+        return True
 
     async def _run_worker(self) -> None:
         server = self._server
@@ -370,7 +392,7 @@ class ClientConnection(asyncio.Protocol):
             try:
                 if isinstance(item, Refused):
                     self._answer_refusal(item)
-                else:
+                elif not self._judged_again(item):
                     await self._process(item)
             except asyncio.CancelledError:
                 raise

@@ -311,7 +311,7 @@ def refusal_reply(header: Header, body: bytes, reason: str, kind: str, header_ve
         if head is not None:
             request = CommandRequest(head[1], {}, "", head[0], False, header.device_name)
             return build_reply(request, CommandResult(False, reason, reason), header_version)
-    if header.type == "STRING" and header.device_name.split("_", 1)[0].upper() == "CMD":
+    if header.type == "STRING" and is_command_type(header.type, header.device_name):
         command_id = legacy_command_id(header.device_name)
         if command_id is not None:
             request = CommandRequest("", {}, "", command_id, True, header.device_name)

@@ -58,10 +58,6 @@ class BodyLimits:
     def __call__(self, message_type: str) -> int:
         return self.per_type.get(message_type, self.default)
 
-    @property
-    def largest(self) -> int:
-        return max([self.default, *self.per_type.values()])
-
 
 #: Called with each complete header; returns a refusal reason, or None to accept the message.
 Admission = Callable[[Header], "str | None"]
@@ -86,12 +82,6 @@ class MessageFramer:
         self._skip = 0  # body bytes of a refused message still to drop
         self._prefix = bytearray()
         self._announced = False
-        self.bytes_dropped = 0
-
-    @property
-    def pending_bytes(self) -> int:
-        """Bytes of an incomplete message held so far (0 between messages)."""
-        return len(self._buffer) + (HEADER_SIZE if self._header is not None else 0)
 
     @property
     def pending_body_size(self) -> int | None:
@@ -173,18 +163,12 @@ class MessageFramer:
                 return reason, "refused"
         return None
 
-    @property
-    def dropping(self) -> bool:
-        """True while the body of a refused message is being dropped."""
-        return self._refusal is not None
-
     def _drop(self, view: memoryview, header: Header, out: list[Framed | Refused]) -> memoryview:
         take = min(self._skip, len(view))
         room = REFUSED_PREFIX - len(self._prefix)
         if room > 0:
             self._prefix += view[: min(room, take)]
         self._skip -= take
-        self.bytes_dropped += take
         view = view[take:]
         if not self._announced and (len(self._prefix) >= REFUSED_PREFIX or self._skip == 0):
             self._announce(header, out)

@@ -299,6 +299,7 @@ class ClientConnection(asyncio.Protocol):
                 if item.header.version > self.header_version:
                     # At once, not when the worker reaches it: on_connect may wait for a v2 hello (§1.5).
                     self.header_version = min(2, item.header.version)
+                    logger.debug("client %s now at header version %d", self.peer, self.header_version)
                 self._work.append(item)
                 self._work_bytes += len(item.body) if isinstance(item, Framed) else len(item.prefix)
             self._wake.set()
@@ -452,9 +453,6 @@ class ClientConnection(asyncio.Protocol):
 
     async def _handle(self, msg: Message) -> None:
         self.messages_received += 1
-        if msg.header_version > self.header_version:
-            self.header_version = min(2, msg.header_version)
-            logger.debug("client %s now at header version %d", self.peer, self.header_version)
         if msg.type == "STATUS":
             return  # keep-alive (§2.1)
         if msg.type == "GET_STATUS":
@@ -599,7 +597,6 @@ class IgtlServer:
         self.keepalive_interval = keepalive_interval
         self.idle_timeout = idle_timeout
         self.header_timeout = header_timeout
-        self.max_body_size = max_body_size
         self.limits = BodyLimits(max_body_size, max_body_sizes)
         self.admission = admission
         self.queue_size = queue_size
@@ -609,7 +606,6 @@ class IgtlServer:
         self.offload_bytes = offload_bytes
         self.client_rate = client_rate
         self.client_burst = client_burst
-        self.total_rate = total_rate
         self._total_rate = RateLimit(total_rate, max(client_burst, total_rate / 10), time.monotonic)
         self.min_header_version = min_header_version
         self.tcp_user_timeout = tcp_user_timeout

@@ -42,7 +42,6 @@ class TrackerSubscriber:
         self.poses = poses
         self.clock = clock
         self.frames = 0
-        self._connected = False
         self._last_message: float | None = None
         self.client = IgtlClient(
             endpoint.host,
@@ -58,22 +57,19 @@ class TrackerSubscriber:
     def connected(self) -> bool:
         """Connected and the stream live: a message arrived within :data:`STREAM_TIMEOUT_S`."""
         last = self._last_message
-        return self._connected and last is not None and self.clock() - last <= STREAM_TIMEOUT_S
+        return self.client.connected and last is not None and self.clock() - last <= STREAM_TIMEOUT_S
 
     async def start(self) -> None:
         await self.client.start()
 
     async def close(self) -> None:
         await self.client.close()
-        self._connected = False
 
     def _on_connect(self) -> None:
-        self._connected = True
         self._last_message = None  # live once this connection delivers something
         logger.info("subscribed to tracker-server %s:%d", self.endpoint.host, self.endpoint.port)
 
     def _on_disconnect(self) -> None:
-        self._connected = False
         logger.warning(
             "tracker-server %s:%d connection lost; reconnecting", self.endpoint.host, self.endpoint.port
         )

@@ -88,10 +88,9 @@ def live_tip(workflow: Workflow) -> dict[str, Any]:
     return out
 
 
-def suggested_points(report: dict[str, Any]) -> list[list[float]]:
-    """Suggested next surface points (model RAS) where the report carries them (guided registration)."""
-    guidance = report.get("guidance") or {}
-    points = guidance.get("suggested_points") if isinstance(guidance, dict) else None
+def suggested_points(guidance: dict[str, Any]) -> list[list[float]]:
+    """The suggested next surface points (model RAS) of the guidance summary (workflow.guidance_summary)."""
+    points = guidance.get("suggested_points")
     out: list[list[float]] = []
     for item in points or []:
         position = item.get("position") if isinstance(item, dict) else item
@@ -102,9 +101,9 @@ def suggested_points(report: dict[str, Any]) -> list[list[float]]:
     return out
 
 
-def guidance_text(workflow: Workflow) -> dict[str, str]:
-    """The guidance in words (workflow.guidance): the expected TRE now, the next point, the goal, the live fit."""
-    summary = workflow.guidance_summary()
+def guidance_text(summary: dict[str, Any]) -> dict[str, str]:
+    """The guidance summary (workflow.guidance_summary) in words: the expected TRE now, the next point, the
+    goal, the live fit."""
     expected = _finite_or_none(summary.get("expected_tre_mm"))
     goal = _finite_or_none(summary.get("target_tre_mm"))
     targets = summary.get("targets", {}).get("description", "the whole model")
@@ -152,6 +151,7 @@ def panel_state(workflow: Workflow) -> dict[str, Any]:
     state = workflow.state
     pointer, reference = workflow.tool_states()
     report = workflow.report()
+    guidance = workflow.guidance_summary()
     matrix = state.reference_to_ras
     residual_by_index: dict[int, float] = {}
     surface_residuals: dict[int, float] = {}
@@ -244,8 +244,8 @@ def panel_state(workflow: Workflow) -> dict[str, Any]:
         },
         "warnings": [str(w) for w in report.get("warnings") or []],
         "verification": report.get("verification"),
-        "suggested": suggested_points({"guidance": workflow.guidance_summary()}),
-        "guidance": guidance_text(workflow),
+        "suggested": suggested_points(guidance),
+        "guidance": guidance_text(guidance),
         "tip": live_tip(workflow),
         "files": session_files(workflow),
     }

@@ -44,7 +44,7 @@ from scipy.spatial import cKDTree
 
 from ._checks import as_points, as_positive
 from .errors import RegistrationInputError
-from .model import PreparedModel
+from .model import PreparedModel, _frozen
 from .noise import residual_covariance, surface_row_covariance
 from .surface import FitDesign
 
@@ -78,14 +78,14 @@ class SurfaceSamples:
         return cached
 
 
-_SAMPLES: dict[int, tuple[PreparedModel, SurfaceSamples]] = {}
-
-
 def surface_samples(model: PreparedModel, spacing_mm: float = SAMPLE_SPACING_MM) -> SurfaceSamples:
-    """Area-uniform points on the model, thinned to one per ``spacing_mm`` voxel; cached per prepared model."""
-    cached = _SAMPLES.get(id(model))
-    if cached is not None and cached[0] is model and cached[1].spacing_mm == spacing_mm:
-        return cached[1]
+    """Area-uniform points on the model, thinned to one per ``spacing_mm`` voxel; kept with the prepared model."""
+    return model.derived(
+        ("guidance surface samples", spacing_mm), lambda: _surface_samples(model, spacing_mm)
+    )
+
+
+def _surface_samples(model: PreparedModel, spacing_mm: float) -> SurfaceSamples:
     areas = model.face_areas
     total = float(areas.sum())
     count = int(min(max(4.0 * total / spacing_mm**2, 1000), 2_000_000))
@@ -101,17 +101,13 @@ def surface_samples(model: PreparedModel, spacing_mm: float = SAMPLE_SPACING_MM)
         + b[:, None] * (corners[:, 2] - corners[:, 0])
     )
     keep = _thin(points, spacing_mm)
-    samples = SurfaceSamples(
+    return SurfaceSamples(
         points=_frozen(points[keep]),
         normals=_frozen(model.face_normals[faces[keep]]),
         area_per_point_mm2=total / max(keep.size, 1),
         spacing_mm=spacing_mm,
         tree=cKDTree(points[keep]),
     )
-    if len(_SAMPLES) >= 4:
-        _SAMPLES.clear()
-    _SAMPLES[id(model)] = (model, samples)
-    return samples
 
 
 @dataclass(frozen=True, eq=False)
@@ -421,9 +417,3 @@ def _thin(points: FloatArray, spacing_mm: float) -> NDArray[np.intp]:
     keys = np.floor(points / spacing_mm).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     return np.sort(first)
-
-
-def _frozen(array: NDArray[Any]) -> NDArray[Any]:
-    array = np.ascontiguousarray(array)
-    array.flags.writeable = False
-    return array

@@ -7,8 +7,9 @@ built once here and reused by every registration on the model.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import open3d as o3d
@@ -23,6 +24,7 @@ IntArray = NDArray[np.int64]
 
 TRE_SAMPLE_SIZE = 256  # vertices kept for worst-case expected TRE over the model
 NORMALS_CACHE_SIZE = 16
+T = TypeVar("T")
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,6 +44,14 @@ class PreparedModel:
     _scene: Any = field(repr=False)
     # smooth_normals of recent point sets (the planned landmarks, asked again by every registration of a session)
     _normals_cache: dict[bytes, tuple[FloatArray, FloatArray]] = field(default_factory=dict, repr=False)
+    # what other algorithms derive from the model once (guidance's surface samples), kept with it
+    _derived: dict[Hashable, Any] = field(default_factory=dict, repr=False)
+
+    def derived(self, key: Hashable, build: Callable[[], T]) -> T:
+        """``build()`` once per ``key`` for this model (a value that depends on the model alone), then kept."""
+        if key not in self._derived:
+            self._derived[key] = build()
+        return cast(T, self._derived[key])
 
     @property
     def face_count(self) -> int:

@@ -311,8 +311,9 @@ def paint_at_frame_rate(
     with clients.lock:
         frames = clients.frames[seen:]
         live = clients.live[live0:]
+        # the tip before painting began: the first frame after ``seen`` may already show the first new place
+        previous = clients.frames[seen - 1][1] if seen else None
     places: list[float] = []  # arrival of the first frame at each new place
-    previous = frames[0][1] if frames else None
     for arrival, tip in frames:
         if previous is not None and np.linalg.norm(tip - previous) > PAINT_MIN_DISTANCE_MM / 2:
             places.append(arrival)
@@ -331,6 +332,8 @@ def paint_at_frame_rate(
         "placed": len(path),
         "places": len(places),
         "collected": collected,
+        # a live fit needs three surface points: the samples that bring the count to three or more
+        "fittable": first_count + collected - max(first_count, 2),
         "fits_published": len(counts),
         "samples_per_s": collected / wall,
         "fits_per_s": len(counts) / wall,
@@ -501,28 +504,32 @@ def live_markdown(runs: list[dict[str, Any]]) -> tuple[list[str], list[tuple[str
         f"{PAINT_MIN_DISTANCE_MM:g}) while the simulated stylus is placed at a new point every tracker frame for "
         f"{PAINT_S:g} s (a walk over well-spread points of the bone); a new place = a tracker frame whose "
         "StylusTipToReference moved; latency = the client's arrival of the live ReferenceToRas with that point's "
-        "PointCount minus the arrival of that frame; CPU = registration-service's over the painting.",
+        "PointCount minus the arrival of that frame (a place is matched to the tip before painting began, so the "
+        "first new place counts); CPU = registration-service's over the painting. A live fit needs three surface "
+        "points: the sample that makes the second has none.",
         "",
-        "| tracker rate | tracker frames/s | new places seen | samples collected | live fits published | samples/s | "
-        "fits/s | latency median | p99 | max | CPU registration-service | withheld |",
+        "| tracker rate | tracker frames/s | new places seen | samples collected (from the third point on) | live "
+        "fits published | samples/s | fits/s | latency median | p99 | max | CPU registration-service | withheld |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in runs:
         p = run["painting"]
         lat = np.array(p["latency_ms"]) if p["latency_ms"] else np.array([np.nan])
         out.append(
-            f"| {run['rate_hz']} Hz | {p['frame_rate']:.1f} | {p['places']} | {p['collected']} | "
+            f"| {run['rate_hz']} Hz | {p['frame_rate']:.1f} | {p['places']} | {p['collected']} ({p['fittable']}) | "
             f"{p['fits_published']} | {p['samples_per_s']:.1f} | {p['fits_per_s']:.1f} | {np.median(lat):.0f} ms | "
             f"{np.percentile(lat, 99):.0f} ms | {lat.max():.0f} ms | {p['cpu']:.0f}% | {p['withheld']} |"
         )
     paint = [r["painting"] for r in runs]
     checks.append(
         (
-            "painting at the tracker's rate: every new sample fitted and published (fits = samples collected)",
-            all(p["fits_published"] >= p["collected"] > 0 for p in paint),
+            "painting at the tracker's rate: every new sample fitted and published (fits = samples collected, "
+            "from the third point on)",
+            all(p["fits_published"] >= p["fittable"] > 0 for p in paint),
             ", ".join(
-                f"{p['fits_published']} fits for {p['collected']} samples ({p['fits_per_s']:.1f} vs "
-                f"{p['samples_per_s']:.1f}/s, {p['frame_rate']:.1f} frames/s) at {r['rate_hz']} Hz"
+                f"{p['fits_published']} fits for {p['fittable']} samples from the third point on, of "
+                f"{p['collected']} ({p['fits_per_s']:.1f} vs {p['samples_per_s']:.1f} samples/s, "
+                f"{p['frame_rate']:.1f} frames/s) at {r['rate_hz']} Hz"
                 for p, r in zip(paint, runs, strict=True)
             ),
         )

@@ -14,10 +14,12 @@ new model or plan, and Reset.
 announced (log, GetStatus ``TargetReached=1``, the report's guidance block, the panel) and, with
 ``registration.stop_sampling_at_target``, sampling stops by itself.
 
-**Guidance** is recomputed after every change (at most every 0.25 s while sampling) on the live registration when
-there is one, else on the registration of record (workflow.guidance); it uses the live fit's own rows
+**Guidance** is recomputed after every change (at most once a second while sampling) on the live registration
+when there is one, else on the registration of record (workflow.guidance); it uses the live fit's own rows
 (``SurfaceResult.design``). Live fits and guidance computations run one at a time (side by side they would only
-contend for the interpreter), so a live fit waits at most for one guidance computation.
+contend for the interpreter), so a live fit waits at most for one guidance computation. While sampling, the live
+fits come first: a guidance computation on many points takes several live fits' time, so it runs at most once a
+second there, and a sample that arrives during one waits for it.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from registration_service.workflow.suggestions import (
 
 logger = logging.getLogger(__name__)
 
-GUIDANCE_INTERVAL_WHILE_SAMPLING_S = 0.25
+GUIDANCE_INTERVAL_WHILE_SAMPLING_S = 1.0
 
 LiveListener = Callable[[], None]
 

@@ -18,8 +18,10 @@ announced (log, GetStatus ``TargetReached=1``, the report's guidance block, the 
 when there is one, else on the registration of record (workflow.guidance); it uses the live fit's own rows
 (``SurfaceResult.design``). Live fits and guidance computations run one at a time (side by side they would only
 contend for the interpreter), so a live fit waits at most for one guidance computation. While sampling, the live
-fits come first: a guidance computation on many points takes several live fits' time, so it runs at most once a
-second there, and a sample that arrives during one waits for it.
+fits come first: a guidance computation on many points takes several live fits' time, so there it runs at most once
+a second and only once no new point has come for as long as the last one took (the stylus paused, or points come
+slower than it computes); a point that arrives during one waits for it. Painting faster than that (a new point
+every tracker frame) leaves the guidance as it was until the stylus pauses.
 """
 
 from __future__ import annotations
@@ -110,6 +112,9 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
         self._computing = asyncio.Lock()
         self._last_live_start = -1e9
         self._last_guidance = -1e9
+        self._guidance_seconds = 0.0  # how long the last guidance computation took
+        self._last_point_at = -1e9  # when the newest surface point came in
+        self._last_point_id = 0
         self._record_key: tuple[Any, ...] = ()
         self.add_outputs_listener(self._state_changed)
 
@@ -210,6 +215,9 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
         if self.session is None:
             return
         state = self.state
+        newest = id(state.surface[-1]) if state.surface else 0
+        if newest != self._last_point_id:
+            self._last_point_id, self._last_point_at = newest, self.clock()
         record = (
             state.session_id,
             id(state.landmark_result),
@@ -373,7 +381,10 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
     async def _refresh_guidance(self) -> None:
         now = self.clock()
         if self._sampling_min_distance is not None:
-            wait = self._last_guidance + GUIDANCE_INTERVAL_WHILE_SAMPLING_S - now
+            wait = max(
+                self._last_guidance + GUIDANCE_INTERVAL_WHILE_SAMPLING_S - now,
+                self._last_point_at + self._guidance_seconds - now,
+            )
             if wait > 0:
                 self._refresh_later(wait)
                 return
@@ -389,7 +400,9 @@ class LiveSteps(GuidanceSteps, CollectionSteps):
             return
         self._last_guidance = now
         async with self._computing:
+            started = self.clock()
             result = await asyncio.to_thread(run_guidance_job, job, self._guidance_regions)
+            self._guidance_seconds = self.clock() - started
         if self.session is None or result.key != self._guidance_key():
             self._guidance_wanted = True  # the state moved on meanwhile: again
             return

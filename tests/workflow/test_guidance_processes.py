@@ -294,7 +294,16 @@ def test_live_registration_while_sampling(stack: Stack, bone: Bone, listener: Li
     stack.ok("StartSurfaceSampling", MinDistanceMm=3)
     paint(stack, [bone.missed(p, 0.5, rng) for p in patch[5:20]], 0.2)
     time.sleep(0.5)
+    painted = time.monotonic()
     stop = stack.ok("StopSurfaceSampling")
+    # the live fits come first, yet with the stylus pausing between points the guidance follows them while sampling
+    with listener.lock:
+        suggested = [
+            m for t, m in listener.messages if mark <= t <= painted and m.device_name == "SuggestedPoints"
+        ]
+    # a new guidance has a new expected TRE (the outputs also republish one unchanged)
+    updates = {m.metadata["ExpectedTRE"] for m in suggested}
+    assert len(updates) >= 3, [m.metadata for m in suggested]
     assert "live registrations" in stop["message"]
     live = [m for m in listener.since(mark, "ReferenceToRas") if m.metadata.get("Live") == "1"]
     counts = [int(m.metadata["PointCount"]) for m in live]

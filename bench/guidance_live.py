@@ -323,6 +323,8 @@ def paint_at_frame_rate(
     latencies = []
     for index, arrival in enumerate(places):
         count = first_count + index + 1
+        if count < 3:
+            continue  # no live fit of its own (a fit needs three points): the next place's fit would be timed
         when = next((t for t, c in live if c >= count), None)
         if when is not None:
             latencies.append((when - arrival) * 1e3)
@@ -510,7 +512,7 @@ def live_markdown(runs: list[dict[str, Any]]) -> tuple[list[str], list[tuple[str
         "StylusTipToReference moved; latency = the client's arrival of the live ReferenceToRas with that point's "
         "PointCount minus the arrival of that frame (a place is matched to the tip before painting began, so the "
         "first new place counts); CPU = registration-service's over the painting. A live fit needs three surface "
-        "points: the sample that makes the second has none.",
+        "points: the sample that makes the second has none, and no latency.",
         "",
         "| tracker rate, run | tracker frames/s | new places seen | samples collected (from the third point on) | "
         "live fits published | samples/s | fits/s | latency median | p99 | max | CPU registration-service | "
@@ -541,7 +543,7 @@ def live_markdown(runs: list[dict[str, Any]]) -> tuple[list[str], list[tuple[str
     judged = f"median of {PAINT_RUNS} runs at each rate, the worst run in brackets"
     for title, value, limit, unit in (
         (
-            "every new sample fitted and published (samples from the third point on without a fit)",
+            "every new sample fitted and published: samples from the third point on left without a fit",
             unfitted,
             0,
             "",

@@ -402,10 +402,8 @@ def measure_rate(rate_hz: int) -> dict[str, Any]:
             fast_span = time.monotonic() - fast0
             final = clients.check("GetStatus")
             clients.check("StopSurfaceSampling")
-            paintings = []
-            for _ in range(
-                PAINT_RUNS
-            ):  # painting at the tracker's rate, each on a fresh set of surface points
+            paintings = []  # painting at the tracker's rate, each run on a fresh set of surface points
+            for _ in range(PAINT_RUNS):
                 clients.check("ClearPoints", Group="Surface")
                 painted = painting_path(bone, int(PAINT_S * rate_hz))
                 sim.place_tip(painted[0])

@@ -14,8 +14,8 @@ new model or plan, and Reset.
 announced (log, GetStatus ``TargetReached=1``, the report's guidance block, the panel) and, with
 ``registration.stop_sampling_at_target``, sampling stops by itself.
 
-**Guidance** is recomputed after every change (at most once a second while sampling) on the live registration
-when there is one, else on the registration of record (workflow.guidance); it uses the live fit's own rows
+**Guidance** is recomputed after every change (less often while sampling, below) on the live registration when
+there is one, else on the registration of record (workflow.guidance); it uses the live fit's own rows
 (``SurfaceResult.design``). Live fits and guidance computations run one at a time (side by side they would only
 contend for the interpreter), so a live fit waits at most for one guidance computation. While sampling, the live
 fits come first: a guidance computation on many points takes several live fits' time, so there it runs at most once

@@ -291,19 +291,28 @@ def painting_path(bone: np.ndarray, count: int) -> np.ndarray:
 def paint_at_frame_rate(
     clients: Clients, sim: SimControl, path: np.ndarray, rate_hz: int, pid: int
 ) -> dict[str, Any]:
-    """Place the tip at the next point of ``path`` once per tracker frame; afterwards match every new place the
-    tracker reported (StylusTipToReference moved) to the live ReferenceToRas with that PointCount."""
+    """Place the tip at the next point of ``path`` once per tracker frame (the next as soon as a frame has shown
+    the last, so that no place is skipped between two frames); afterwards match every new place the tracker
+    reported (StylusTipToReference moved) to the live ReferenceToRas with that PointCount."""
     status = clients.check("GetStatus")
     first_count = int(status["SurfacePoints"])
     with clients.lock:
         seen, live0 = len(clients.frames), len(clients.live)
     cpu0, wall0 = _cpu_seconds(pid), time.monotonic()
     period = 1.0 / rate_hz
-    for k, point in enumerate(path):
+    for point in path:
+        with clients.lock:
+            shown, before = len(clients.frames), clients.frames[-1][1]
         sim.place_tip(point)
-        rest = wall0 + (k + 1) * period - time.monotonic()
-        if rest > 0:
-            time.sleep(rest)
+        deadline = time.monotonic() + 3 * period  # a frame lost on the way: go on
+        while time.monotonic() < deadline:
+            with clients.lock:
+                moved = len(clients.frames) > shown and bool(
+                    np.linalg.norm(clients.frames[-1][1] - before) > PAINT_MIN_DISTANCE_MM / 2
+                )
+            if moved:
+                break
+            time.sleep(0.001)
     wall = time.monotonic() - wall0
     cpu = 100.0 * (_cpu_seconds(pid) - cpu0) / wall
     time.sleep(0.5)  # the last fits

@@ -22,6 +22,7 @@ import sys
 import tempfile
 import threading
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -187,11 +188,13 @@ def _wait(predicate: Any, timeout: float) -> bool:
     return False
 
 
-def _first_frame_moved(clients: Clients, seen: int, previous: np.ndarray | None) -> float | None:
-    """Arrival of the first tracker frame after index ``seen`` whose tip left ``previous``."""
+def _first_frame_moved(
+    clients: Clients, seen: int, previous: np.ndarray | None, apart_mm: float = MIN_DISTANCE_MM / 2
+) -> float | None:
+    """Arrival of the first tracker frame after index ``seen`` whose tip left ``previous`` (by ``apart_mm``)."""
     with clients.lock:
         for arrival, tip in clients.frames[seen:]:
-            if previous is None or np.linalg.norm(tip - previous) > MIN_DISTANCE_MM / 2:
+            if previous is None or np.linalg.norm(tip - previous) > apart_mm:
                 return arrival
     return None
 
@@ -304,15 +307,8 @@ def paint_at_frame_rate(
         with clients.lock:
             shown, before = len(clients.frames), clients.frames[-1][1]
         sim.place_tip(point)
-        deadline = time.monotonic() + 3 * period  # a frame lost on the way: go on
-        while time.monotonic() < deadline:
-            with clients.lock:
-                moved = len(clients.frames) > shown and bool(
-                    np.linalg.norm(clients.frames[-1][1] - before) > PAINT_MIN_DISTANCE_MM / 2
-                )
-            if moved:
-                break
-            time.sleep(0.001)
+        # the next place once a frame has shown this one (an arrival time); a frame lost on the way: after three
+        _wait(partial(_first_frame_moved, clients, shown, before, PAINT_MIN_DISTANCE_MM / 2), 3 * period)
     wall = time.monotonic() - wall0
     cpu = 100.0 * (_cpu_seconds(pid) - cpu0) / wall
     time.sleep(0.5)  # the last fits

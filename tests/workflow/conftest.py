@@ -117,7 +117,9 @@ def config(tmp_path: Path) -> ServiceConfig:
         ServiceConfig(),
         tip_calibration=tip,
         session_dir=tmp_path / "sessions",
-        collection=CollectionSettings(timeout_s=0.3),
+        # 10 frames of the 100 Hz test stylus are 0.1 s; the rest is room for a loaded machine, where a guidance
+        # computation in a worker thread slows the loop that feeds the frames
+        collection=CollectionSettings(timeout_s=1.0),
         # The tests write their input files in tmp_path: the folder SetModel/SetPlannedLandmarks may read.
         access=AccessSettings(file_directories=(tmp_path, BUNDLED_DATA)),
     )

@@ -12,7 +12,6 @@ from registration_service.session import JOURNAL_NAME
 from registration_service.workflow import Workflow
 
 from .conftest import POINTER, TRUE_REFERENCE_TO_RAS, Stylus, rigid, spread_points
-from .test_guidance import settled
 from .test_workflow import collect_all, run, snapshot, write_plan
 
 
@@ -24,10 +23,7 @@ async def _registered(workflow: Workflow, stylus: Stylus, vertices: np.ndarray, 
     assert (await run(workflow, "RegisterLandmarks")).ok
     result = await run(workflow, "RegisterSurface")
     assert result.ok, result.message
-    # the guidance that follows a registration computes in a worker thread and slows the loop, where the stylus's
-    # frames come from (a collection here has 0.3 s to see 10 of them): let it finish, then let fresh poses arrive
-    await settled(workflow)
-    await stylus.wait_frames(3)  # writing the session files held the loop too
+    await stylus.wait_frames(3)  # writing the session files held the loop: let fresh poses arrive
     return planned
 
 

@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"navdemo: {exc}", file=sys.stderr)
         return EXIT_USAGE
     options.out.mkdir(parents=True, exist_ok=True)
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     result: DemoResult | None = None
     try:
         demo.start_services()
@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         # a second Ctrl-C or SIGTERM must not interrupt the clean-up
-        previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         demo.stop_services()
         if result is not None:
@@ -262,8 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                 demo.record_ground_truth(result)
             except (OSError, ValueError) as exc:
                 print(f"navdemo: could not add the ground truth to the report: {exc}", file=sys.stderr)
-        signal.signal(signal.SIGINT, previous_int)
-        signal.signal(signal.SIGTERM, previous)
+        # The handlers stay ignoring: navdemo ends here, and a second signal arriving just after the clean-up would
+        # otherwise kill it (exit -2) instead of letting it return its code.
         print(
             f"navdemo: logs in {options.out / 'logs'}", file=sys.stderr
         ) if not args.print_commands else None
